@@ -1,0 +1,34 @@
+"""Small argument checks shared by the modules (one-line errors naming the argument)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .errors import ConfigurationError
+
+__all__ = ["as_finite_array", "check_last_dim"]
+
+
+def as_finite_array(x, name: str, *, ndim_min: int = 0) -> np.ndarray:
+    """Return ``x`` as a float64 array, refusing NaN/inf and non-numeric input.
+
+    Only for concrete (non-traced) inputs at API edges; traced JAX values pass through
+    the pure functions unchecked.
+    """
+    try:
+        arr = np.asarray(x, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ConfigurationError(f"argument {name!r}: not a numeric array ({exc})") from None
+    if arr.ndim < ndim_min:
+        raise ConfigurationError(f"argument {name!r}: expected at least {ndim_min} dimension(s), got a scalar")
+    if not np.all(np.isfinite(arr)):
+        bad = np.argwhere(~np.isfinite(arr))[0].tolist()
+        raise ConfigurationError(f"argument {name!r}: non-finite value at index {bad}")
+    return arr
+
+
+def check_last_dim(arr: np.ndarray, n: int, name: str) -> None:
+    """Refuse an array whose last dimension is not ``n``."""
+    if arr.ndim == 0 or arr.shape[-1] != n:
+        got = "a scalar" if arr.ndim == 0 else f"shape {arr.shape}"
+        raise ConfigurationError(f"argument {name!r}: last dimension must be {n}, got {got}")
