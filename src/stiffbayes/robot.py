@@ -247,6 +247,13 @@ class Robot(eqx.Module):
             **kwargs,
         )
 
+    @classmethod
+    def from_urdf(cls, path, *, tip_link=None, name=None, **kwargs) -> "Robot":
+        """Build a robot from a URDF file through pinocchio (see :func:`stiffbayes.urdf.robot_from_urdf`)."""
+        from .urdf import robot_from_urdf
+
+        return robot_from_urdf(path, tip_link=tip_link, name=name, **kwargs)
+
     def replace(self, **changes) -> "Robot":
         """A copy with some fields replaced (the robot itself is immutable)."""
         import dataclasses

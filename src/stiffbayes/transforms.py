@@ -102,24 +102,47 @@ def rpy_to_matrix(rpy):
 
 
 def log_so3(r):
-    """Rotation vector w (axis * angle, |w| <= pi) with exp([w]x) = R.
+    r"""Rotation vector w (axis * angle, |w| <= pi) with exp([w]x) = R.
 
-    Smooth near the identity (uses the series of t / (2 sin t)); near pi it falls back
-    to the symmetric part, which is adequate for pose errors in IK.
+    With :math:`v = (R_{32}-R_{23}, R_{13}-R_{31}, R_{21}-R_{12}) = 2 \sin t \, a` and
+    :math:`c = (\mathrm{tr} R - 1)/2 = \cos t`, the angle is
+    :math:`t = \mathrm{atan2}(|v|/2, c)` and :math:`w = t / (2 \sin t) \, v`. Three
+    branches keep values *and* derivatives finite and accurate to ~1e-15:
+
+    * t < 1e-3: :math:`w = (1/2 + \sin^2 t / 12) v` (series, exact to O(t^4); the
+      derivative at the identity is the identity, not NaN);
+    * c < -1/2 (t > 2π/3): the axis from the symmetric part,
+      :math:`a a^T = ((R + R^T)/2 - c I) / (1 - c)`, column of the largest diagonal,
+      sign chosen so that :math:`a \cdot v \ge 0` (the sign is arbitrary at t = π);
+    * otherwise the plain formula.
     """
-    tr = r[..., 0, 0] + r[..., 1, 1] + r[..., 2, 2]
-    cos_t = jnp.clip((tr - 1.0) / 2.0, -1.0, 1.0)
-    t = jnp.arccos(cos_t)
+    r = jnp.asarray(r)
     vee = jnp.stack([r[..., 2, 1] - r[..., 1, 2], r[..., 0, 2] - r[..., 2, 0], r[..., 1, 0] - r[..., 0, 1]], -1)
-    small = t < 1e-6
-    t_safe = jnp.where(small, 1.0, t)
-    factor = jnp.where(small, 0.5 + t**2 / 12.0, t_safe / (2.0 * jnp.sin(jnp.where(small, 1.0, t_safe))))
-    near_pi = t > jnp.pi - 1e-6
-    # near pi: axis from the diagonal of (R + I) / 2
-    diag = jnp.sqrt(jnp.clip((jnp.stack([r[..., 0, 0], r[..., 1, 1], r[..., 2, 2]], -1) + 1.0) / 2.0, 0.0, 1.0))
-    sign = jnp.where(vee >= 0, 1.0, -1.0)
-    w_pi = t[..., None] * diag * sign
-    return jnp.where(near_pi[..., None], w_pi, factor[..., None] * vee)
+    c = (r[..., 0, 0] + r[..., 1, 1] + r[..., 2, 2] - 1.0) / 2.0
+    s2 = jnp.sum(vee**2, -1) / 4.0  # sin^2 t (smooth everywhere)
+    small = (c > 0.0) & (s2 < 1e-6)
+    near_pi = c < -0.5
+    s2_safe = jnp.where(small | (s2 <= 0.0), 1.0, s2)
+    s = jnp.where(s2 > 0.0, jnp.sqrt(s2_safe), 0.0)
+    s = jnp.where(small, 1.0, s)
+    t = jnp.arctan2(s, jnp.where(small, 1.0, c))
+    # generic branch (s > 0 there)
+    factor = jnp.where(small | near_pi, 0.5, t / (2.0 * jnp.where(small | near_pi, 1.0, s)))
+    factor = jnp.where(small, 0.5 + s2 / 12.0, factor)
+    w_generic = factor[..., None] * vee
+    # near pi: axis from the symmetric part
+    sym = 0.5 * (r + jnp.swapaxes(r, -1, -2))
+    denom = jnp.where(near_pi, 1.0 - c, 1.0)
+    b = (sym - c[..., None, None] * jnp.eye(3)) / denom[..., None, None]
+    diag = jnp.stack([b[..., 0, 0], b[..., 1, 1], b[..., 2, 2]], -1)
+    k = jnp.argmax(diag, -1)
+    col = jnp.take_along_axis(b, k[..., None, None], axis=-1)[..., 0]
+    bkk = jnp.take_along_axis(diag, k[..., None], axis=-1)[..., 0]
+    bkk = jnp.where(near_pi & (bkk > 0.0), bkk, 1.0)
+    axis = col / jnp.sqrt(bkk)[..., None]
+    sign = jnp.where(jnp.sum(axis * vee, -1) < 0.0, -1.0, 1.0)
+    w_pi = (sign * t)[..., None] * axis
+    return jnp.where(near_pi[..., None], w_pi, w_generic)
 
 
 def pose_error(t_current, t_target):

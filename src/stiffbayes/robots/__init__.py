@@ -60,6 +60,13 @@ def _get(table: dict, key: str, where: str, *, n: int | None = None, optional=Fa
     return value
 
 
+def _table(doc: dict, key: str, where: str) -> dict:
+    value = doc.get(key, {})
+    if not isinstance(value, dict):
+        raise RobotDefinitionError(f"{where}: [{key}] must be a table")
+    return value
+
+
 def robot_from_toml(path, *, tool_length: float = 0.0) -> Robot:
     """Read a robot TOML file (see the module docstring for the keys)."""
     path = Path(path)
@@ -93,12 +100,12 @@ def robot_from_toml(path, *, tool_length: float = 0.0) -> Robot:
     a = _get(dh, "a", wdh, n=n) * ls
     alpha = _get(dh, "alpha", wdh, n=n) * as_
     offset = _get(dh, "offset", wdh, n=n, optional=True, default=np.zeros(n)) * as_
-    lim = doc.get("limits", {})
+    lim = _table(doc, "limits", where)
     wl = f"{where} [limits]"
     lower = _get(lim, "lower", wl, n=n, optional=True, default=np.full(n, -2 * np.pi / as_)) * as_
     upper = _get(lim, "upper", wl, n=n, optional=True, default=np.full(n, 2 * np.pi / as_)) * as_
     vmax = _get(lim, "velocity_max", wl, n=n, optional=True, default=np.full(n, np.pi / as_)) * as_
-    links = doc.get("links", {})
+    links = _table(doc, "links", where)
     wk = f"{where} [links]"
     masses = _get(links, "mass", wk, n=n, optional=True, default=np.zeros(n))
     coms = _get(links, "com", wk, n=n, optional=True, default=np.zeros((n, 3)))
@@ -106,7 +113,7 @@ def robot_from_toml(path, *, tool_length: float = 0.0) -> Robot:
         raise RobotDefinitionError(f"{wk}: 'com' must be {n} rows of 3 numbers")
     coms = coms * ls
     com_frame = links.get("com_frame", "dh")
-    tool_t = doc.get("tool", {})
+    tool_t = _table(doc, "tool", where)
     wt = f"{where} [tool]"
     xyz = _get(tool_t, "xyz", wt, n=3, optional=True, default=np.zeros(3)) * ls
     rpy = _get(tool_t, "rpy", wt, n=3, optional=True, default=np.zeros(3)) * as_
@@ -117,29 +124,32 @@ def robot_from_toml(path, *, tool_length: float = 0.0) -> Robot:
         extra = np.eye(4)
         extra[2, 3] = tool_length
         tool = tool @ extra
-    stiff = doc.get("stiffness", {})
+    stiff = _table(doc, "stiffness", where)
     nominal = _get(stiff, "nominal", f"{where} [stiffness]", n=n, optional=True, default=None)
     payload = _get(doc, "payload_max_kg", where, optional=True, default=0.0)
     if not isinstance(payload, (int, float)) or payload < 0:
         raise RobotDefinitionError(f"{where}: payload_max_kg must be a non-negative number")
-    return Robot.from_dh(
-        d,
-        a,
-        alpha,
-        offset=offset,
-        convention=doc["convention"],
-        lower=lower,
-        upper=upper,
-        velocity_max=vmax,
-        tool=tool,
-        name=str(doc["name"]),
-        masses=masses,
-        coms=coms,
-        com_frame=com_frame,
-        payload_max=float(payload),
-        nominal_stiffness=nominal,
-        source=str(doc["source"]),
-    )
+    try:
+        return Robot.from_dh(
+            d,
+            a,
+            alpha,
+            offset=offset,
+            convention=doc["convention"],
+            lower=lower,
+            upper=upper,
+            velocity_max=vmax,
+            tool=tool,
+            name=str(doc["name"]),
+            masses=masses,
+            coms=coms,
+            com_frame=com_frame,
+            payload_max=float(payload),
+            nominal_stiffness=nominal,
+            source=str(doc["source"]),
+        )
+    except RobotDefinitionError as exc:
+        raise RobotDefinitionError(f"{where}: {exc}") from None
 
 
 def load_robot(name_or_path, *, tool_length: float = 0.0) -> Robot:
@@ -156,7 +166,7 @@ def load_robot(name_or_path, *, tool_length: float = 0.0) -> Robot:
     """
     s = str(name_or_path)
     p = Path(s)
-    if s.endswith(".toml") or p.exists():
+    if s.endswith(".toml") or p.is_file():
         if not p.exists():
             raise RobotDefinitionError(f"{s}: robot file not found")
         return robot_from_toml(p, tool_length=tool_length)

@@ -1,0 +1,6 @@
+"""``python -m stiffbayes``: the command line (same as the ``stiffbayes`` console script)."""
+
+from stiffbayes.cli import main
+
+if __name__ == "__main__":
+    main()
