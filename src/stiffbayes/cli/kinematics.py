@@ -80,7 +80,7 @@ def jacobian_cmd(
     frame: str = typer.Option("base", "--frame", help="'base' (jacobian_base) or 'tool' (jacobian_tool)"),
     tool_length: float = typer.Option(0.0, "--tool-length", help="extra tool length along TCP z [m]"),
 ) -> None:
-    """Geometric Jacobian of the TCP (6 x n, rows [v (m/rad); w (1)])."""
+    """Geometric Jacobian of the TCP (6 x n): linear rows v (m/rad) over angular rows w."""
     from ..kinematics import jacobian_base, jacobian_tool, manipulability, singular_values
 
     if frame not in ("base", "tool"):
