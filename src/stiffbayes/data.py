@@ -50,7 +50,6 @@ import csv
 import math
 import os
 import re
-import tempfile
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -59,6 +58,7 @@ from typing import Any, Mapping, NamedTuple
 import numpy as np
 import pandas as pd
 
+from ._io import atomic_write_many
 from .errors import ConfigurationError, DataError, RobotDefinitionError, StiffbayesError
 from .robot import Robot
 from .robots import list_robots, load_robot
@@ -674,34 +674,19 @@ def write_table(dataset: Dataset, path) -> tuple[Path, Path]:
     frame = _validate_frame(dataset.frame, dataset.meta, path)
     side = sidecar_path(path)
     toml_text = _toml_dumps(_meta_doc(dataset.meta, side))
-    tmps: list[str] = []
-    try:
-        fd, tmp_table = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        os.close(fd)
-        tmps.append(tmp_table)
+    tomllib.loads(toml_text)  # never write a sidecar we could not read back
+
+    def write_frame(tmp):
         if suffix == ".csv":
-            _csv_text(frame).to_csv(tmp_table, index=False, lineterminator="\n")
+            _csv_text(frame).to_csv(tmp, index=False, lineterminator="\n")
         else:
             pq_frame = frame.copy()
             pq_frame["sensor"] = pq_frame["sensor"].astype(str)
-            pq_frame.to_parquet(tmp_table, index=False, engine="pyarrow")
-        fd, tmp_side = tempfile.mkstemp(prefix=f".{side.name}.", suffix=".tmp", dir=side.parent)
-        with os.fdopen(fd, "w") as fh:
-            fh.write(toml_text)
-        tmps.append(tmp_side)
-        tomllib.loads(toml_text)  # never write a sidecar we could not read back
-        os.replace(tmp_table, path)
-        tmps.remove(tmp_table)
-        os.replace(tmp_side, side)
-        tmps.remove(tmp_side)
-    except OSError as exc:
-        raise DataError(f"{path}: cannot write ({exc.strerror or exc})") from None
-    finally:
-        for t in tmps:
-            try:
-                os.unlink(t)
-            except OSError:
-                pass
+            pq_frame.to_parquet(tmp, index=False, engine="pyarrow")
+
+    atomic_write_many(
+        {path: write_frame, side: lambda tmp: Path(tmp).write_text(toml_text)}, error=DataError
+    )
     return path, side
 
 

@@ -18,8 +18,6 @@ All maths is batched over leading dimensions; the map is one vmapped Jacobian ca
 from __future__ import annotations
 
 import io
-import os
-import tempfile
 from pathlib import Path
 from typing import NamedTuple
 
@@ -28,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
+from ._io import atomic_write_bytes
 from .errors import ConfigurationError
 from .kinematics import _check_q, _joint_frames_single, jacobian_base
 from .robot import Robot
@@ -312,20 +311,3 @@ def plot_dexterity_map(dmap: DexterityMap, path=None, *, zones=(), title=None) -
     return data
 
 
-def atomic_write_bytes(path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file in the same folder and a rename."""
-    path = Path(path)
-    try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent if str(path.parent) else ".")
-    except OSError as exc:
-        raise ConfigurationError(f"{path}: cannot write ({exc.strerror})") from None
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except OSError as exc:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise ConfigurationError(f"{path}: cannot write ({exc.strerror})") from None

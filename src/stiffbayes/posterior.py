@@ -18,8 +18,6 @@ campaign's stopping quantity —, r_hat and the bulk/tail effective sample sizes
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 import warnings
 from pathlib import Path
 from typing import NamedTuple
@@ -28,6 +26,7 @@ import arviz as az
 import numpy as np
 import pandas as pd
 
+from ._io import atomic_write
 from .errors import ConfigurationError, DataError
 
 __all__ = ["Posterior", "ConvergenceWarning", "Prediction", "hdi", "R_HAT_MAX", "ESS_MIN"]
@@ -359,16 +358,7 @@ class Posterior:
         if not path.parent.exists():
             raise ConfigurationError(f"{path}: folder {path.parent} does not exist")
         self._sync_attrs()
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        os.close(fd)
-        try:
-            self.idata.to_netcdf(tmp)
-            os.replace(tmp, path)
-        except OSError as exc:
-            raise ConfigurationError(f"{path}: cannot write ({exc.strerror or exc})") from None
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
+        atomic_write(path, self.idata.to_netcdf)
         return path
 
     @classmethod

@@ -29,8 +29,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 import warnings
 from pathlib import Path
 from typing import Optional
@@ -39,6 +37,7 @@ import numpy as np
 import typer
 from typer.core import TyperCommand
 
+from .._io import atomic_write
 from ..errors import ConfigurationError, DataError
 from ._common import print_json, to_jsonable
 
@@ -189,16 +188,7 @@ class _ClassicalFile:
 
 def _write_atomic(path: Path, write) -> None:
     """Write through ``write(tmp_path)`` to a temporary file, then os.replace."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except OSError as exc:
-        raise ConfigurationError(f"{path}: cannot write ({exc.strerror or exc})") from None
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    atomic_write(path, write)
 
 
 def _read_any(path: Path):
