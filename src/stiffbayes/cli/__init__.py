@@ -32,20 +32,34 @@ def _root() -> None:
 
 
 # one module per area; each defines register(app)
-_AREAS = ["kinematics"]
+_AREAS = ["kinematics", "data", "design", "campaign", "fit"]
 
 for _area in _AREAS:
     importlib.import_module(f"{__name__}.{_area}").register(app)
 
 
 def main(argv: list[str] | None = None) -> None:
-    """Entry point of the console script (exits with the command's status)."""
+    """Entry point of the console script (exits with the command's status).
+
+    Usage errors (unknown option, missing argument, bad value) and every
+    :class:`StiffbayesError` print one line on stderr and exit 2; no traceback.
+    """
+    from typer.exceptions import Abort, TyperException
+
     try:
-        app(args=argv, prog_name="stiffbayes")
+        rv = app(args=argv, prog_name="stiffbayes", standalone_mode=False)
     except StiffbayesError as exc:
-        msg = " ".join(str(exc).split())
-        print(f"stiffbayes: error: {msg}", file=sys.stderr)
-        sys.exit(2)
+        _fail(str(exc), 2)
+    except TyperException as exc:  # typer's click: UsageError, BadParameter, ...
+        code = getattr(exc, "exit_code", 2) or 2
+        _fail(f"{exc.format_message()} (see 'stiffbayes --help')", code)
+    except (Abort, EOFError):
+        _fail("aborted", 1)
     except KeyboardInterrupt:
-        print("stiffbayes: interrupted", file=sys.stderr)
-        sys.exit(130)
+        _fail("interrupted", 130)
+    sys.exit(rv if isinstance(rv, int) else 0)
+
+
+def _fail(message: str, code: int) -> None:
+    print(f"stiffbayes: error: {' '.join(message.split())}", file=sys.stderr)
+    sys.exit(code)

@@ -18,6 +18,11 @@ Faults (constructor arguments, or changed at run time with :meth:`set`):
 line without its terminator, glued to the next one), :meth:`silence` (stop sending:
 the reader times out), :meth:`inject` (raw bytes sent next), :meth:`unplug` (close
 the master: the reader sees an I/O error or EOF and the port path vanishes).
+
+:class:`PoseWire` is a ``value_fn`` for a wire potentiometer on a simulated arm: the
+wire length |T·s − a| from a fixed anchor a (base frame) to a tool point s, with the
+TCP pose T taken from any ``pose_fn`` — e.g. ``FakeURController.tcp_pose`` (the fake
+UR controller's plant, so that robot and sensor share one simulated truth).
 """
 
 from __future__ import annotations
@@ -32,9 +37,35 @@ from typing import Callable
 
 import numpy as np
 
-__all__ = ["FakeSerialDevice"]
+__all__ = ["FakeSerialDevice", "PoseWire"]
 
 _GARBAGE = (b"\x00\xff\xfe\x80", b"V=abc", b"#@!?*", b"D==", b"\x1b[2J ERROR 17", b"1.2.3.4")
+
+
+class PoseWire:
+    r"""The length of a wire from a fixed anchor to a tool point, as a ``value_fn``.
+
+    .. math:: x = \lVert R\,s_{tool} + p - a_{base} \rVert
+
+    with (R, p) the TCP pose returned by ``pose_fn()`` (4x4, base frame), ``s_tool``
+    the wire's attachment point in the tool frame and ``a_base`` the anchor (the
+    reading model of :class:`stiffbayes.sensors.WirePotentiometer`).
+
+    Parameters
+    ----------
+    pose_fn : callable () -> (4, 4) TCP pose [m]
+    anchor_base : (3,) anchor [m], base frame
+    offset_tool : (3,) attachment point [m], tool frame
+    """
+
+    def __init__(self, pose_fn: Callable[[], np.ndarray], anchor_base, offset_tool=(0.0, 0.0, 0.0)):
+        self.pose_fn = pose_fn
+        self.anchor_base = np.asarray(anchor_base, dtype=np.float64).reshape(3)
+        self.offset_tool = np.asarray(offset_tool, dtype=np.float64).reshape(3)
+
+    def __call__(self) -> float:
+        t = np.asarray(self.pose_fn(), dtype=np.float64).reshape(4, 4)
+        return float(np.linalg.norm(t[:3, :3] @ self.offset_tool + t[:3, 3] - self.anchor_base))
 
 
 class FakeSerialDevice:

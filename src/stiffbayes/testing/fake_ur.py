@@ -33,6 +33,14 @@ Joints move on UR's moveJ profile: every joint reaches the target at the same ti
 the leading joint on a trapezoid (or triangle) with the commanded speed v [rad/s]
 and acceleration a [rad/s^2]: T = D/v + v/a if D >= v²/a else 2 sqrt(D/a), with
 D = max |q_target - q_start|. ``stopJ(a)`` decelerates the current velocity at a.
+``time_scale = s`` (default 1) plays every motion s times faster than real time, for
+tests: the profile of moveJ(v, a) is run with v·s and a·s² (same path, duration T/s;
+the streamed joint speeds are s times the real ones), except that a sped-up motion
+still lasts ``min_scaled_motion_s`` (0.02 s, a few control cycles) when its real
+duration allows; the command log keeps the commanded v and a. ``finish_delay_s``
+(default 0) delays the async-progress word's "finished" after an async move ends
+(the arm is at rest meanwhile): on a loaded test machine a client's two RTDE
+streams can lag each other by more than a sped-up motion lasts.
 
 Start it with :class:`FakeURController` (a context manager; ``.host`` is its
 address) or from a shell: ``python -m stiffbayes.testing.fake_ur --host 127.0.0.2
@@ -47,6 +55,11 @@ the TCP, base frame) can be plugged in through a picklable spec (a
 process with ``plant_kwargs``), e.g. :class:`SimPlant` around
 ``stiffbayes.backends.sim.SimulatedRobot`` (``plant="stiffbayes.testing.fake_ur:SimPlant"``).
 Poses are streamed in UR's format [x, y, z, rx, ry, rz] (rotation vector).
+:class:`PlantForceRig` is a declared automatic force rig for
+:mod:`stiffbayes.hardware` tests: it hangs loads on such a plant through the control
+port (:func:`control_request`); :meth:`FakeURController.tcp_pose` returns the
+streamed TCP pose as a 4x4 transform (e.g. for a simulated wire potentiometer,
+:class:`stiffbayes.testing.fake_serial.PoseWire`).
 
 Every message received is appended to a JSON-lines log (one object per line,
 flushed per line): ``kind`` is ``connect`` / ``disconnect`` / ``rtde`` (setup,
@@ -91,6 +104,8 @@ __all__ = [
     "FkPlant",
     "SimPlant",
     "make_plant",
+    "PlantForceRig",
+    "control_request",
     "serve",
     "main",
     "RTDE_PORT",
@@ -339,6 +354,9 @@ class FakeURConfig:
     serial_number: str = "20215500123"
     robot_model: str = "UR5"
     steady_delay: float = 0.1  # s at rest before is_steady() is true
+    time_scale: float = 1.0  # motions run this many times faster than real time (tests)
+    min_scaled_motion_s: float = 0.02  # ... but a sped-up motion lasts at least this long
+    finish_delay_s: float = 0.0  # an ended async moveJ reports "finished" this much later
 
     @property
     def max_frequency(self) -> float:
@@ -445,11 +463,12 @@ class _ControlScript:
             c.log.write("command", name=name, cmd=cmd, q=q, speed=v, acceleration=a, **{"async": asyn},
                         q_from=c.q.tolist(), controller_time=c.now)
             self.stop_async_move()
+            s = c.scale_for(_MoveJ(c.q, q, v, a, c.now).T)
             if asyn == 1:
                 self.write_async(0)  # move_thread: signal_async_operation_started()
-                c.start_motion(_MoveJ(c.q, q, v, a, c.now), "async", name)
+                c.start_motion(_MoveJ(c.q, q, v * s, a * s * s, c.now), "async", name)
             else:
-                c.start_motion(_MoveJ(c.q, q, v, a, c.now), "sync", name)
+                c.start_motion(_MoveJ(c.q, q, v * s, a * s * s, c.now), "sync", name)
                 if c.motion is not None:
                     self.pending = name
         elif cmd in (33, 34):
@@ -460,7 +479,8 @@ class _ControlScript:
             if moving and float(np.max(np.abs(c.qd))) > 0.0:
                 if asyn == 1:
                     self.write_async(0)  # stop_thread: signal_async_operation_started()
-                c.start_motion(_Decel(c.q, c.qd, a, c.now), "sync" if asyn != 1 else "stop", name)
+                s = c.cfg.time_scale
+                c.start_motion(_Decel(c.q, c.qd, a * s * s, c.now), "sync" if asyn != 1 else "stop", name)
                 if asyn != 1 and c.motion is not None:
                     self.pending = name
             else:
@@ -510,6 +530,7 @@ class _Controller:
         self.motion_kind = None
         self.motion_name = None
         self.last_motion_end = -1e9
+        self.finish_at = None  # controller time at which an ended async move reports "finished"
         self.in_int = [0] * 48
         self.in_double = [0.0] * 48
         self.in_bits = [0, 0]
@@ -577,6 +598,7 @@ class _Controller:
 
     # ----------------------------------------------------------- motion
     def start_motion(self, motion, kind, name):
+        self.finish_at = None  # the new motion's own progress word is already written
         self.motion, self.motion_kind, self.motion_name = motion, kind, name
         self.log.write("motion", event="start", name=name, mode=kind, q_from=self.q.tolist(),
                        q_to=motion.final.tolist(), duration=motion.T, controller_time=self.now)
@@ -597,9 +619,19 @@ class _Controller:
         self.last_motion_end = self.now
         self.log.write("motion", event="end", name=self.motion_name, q=self.q.tolist(), controller_time=self.now)
         if kind in ("async", "stop") and self.program is not None:
-            self.program.async_finished()
+            if self.cfg.finish_delay_s > 0:
+                self.finish_at = self.now + self.cfg.finish_delay_s
+            else:
+                self.program.async_finished()
+
+    def _report_finished(self, force=False):
+        if self.finish_at is not None and (force or self.now >= self.finish_at):
+            self.finish_at = None
+            if self.program is not None:
+                self.program.async_finished()
 
     def halt(self, reason):
+        self._report_finished(force=True)
         if self.motion is not None:
             kind = self.motion_kind
             self.motion = None
@@ -613,6 +645,15 @@ class _Controller:
         if self.program is not None and self.program.pending is not None:
             self.program.pending = None
             self.program.executing = True
+
+    def scale_for(self, duration: float) -> float:
+        """The time scale of a motion that takes ``duration`` s in real time: ``time_scale``,
+        but never below ``min_scaled_motion_s`` (a sped-up motion still spans several
+        control cycles, so that a client sees it run) nor above real time."""
+        s = float(self.cfg.time_scale)
+        if s <= 1.0 or duration <= 0.0:
+            return s
+        return max(1.0, min(s, duration / max(self.cfg.min_scaled_motion_s, 1e-9)))
 
     def is_steady(self):
         return self.motion is None and self.now - self.last_motion_end >= self.cfg.steady_delay
@@ -721,6 +762,7 @@ class _Controller:
                 self.q, self.qd, self.qdd = q, qd, qdd
                 if self.motion.done(self.now):
                     self._end_motion()
+            self._report_finished()
             self._fire_armed()
             if self.program is not None and self.runtime == PLAYING:
                 self.program.step()
@@ -1480,6 +1522,8 @@ class FakeURController:
     control_hz : control cycle [Hz]; default 500 (e-Series) / 125 (CB3).
     initial_q : (6,) joint angles at start [rad].
     start_timeout : seconds to wait for the process to listen.
+    **config : other :class:`FakeURConfig` fields, e.g. ``time_scale`` (motions run that
+        many times faster than real time), ``plant_hz``, ``steady_delay``.
 
     Use as a context manager; :meth:`stop` terminates the process and closes every
     socket. Fault injection: :meth:`drop`, :meth:`protective_stop`,
@@ -1581,16 +1625,7 @@ class FakeURController:
     # ------------------------------------------------------------ control port
     def request(self, op: str, timeout: float = 5.0, **kw):
         """Send one control request; returns its result (raises RuntimeError on failure)."""
-        with socket.create_connection((self.cfg.host, self.cfg.control_port), timeout=timeout) as s:
-            s.sendall((json.dumps({"op": op, **kw}, default=_json_default) + "\n").encode())
-            f = s.makefile("rb")
-            line = f.readline()
-        if not line:
-            raise RuntimeError(f"fake UR control port closed during {op!r}")
-        reply = json.loads(line)
-        if not reply.get("ok"):
-            raise RuntimeError(reply.get("error"))
-        return reply.get("result")
+        return control_request(self.cfg.host, self.cfg.control_port, op, timeout=timeout, **kw)
 
     def state(self) -> dict:
         return self.request("state")
@@ -1651,6 +1686,12 @@ class FakeURController:
     def plant_call(self, method: str, *args, **kwargs):
         return self.request("plant_call", method=method, args=list(args), kwargs=kwargs)
 
+    def tcp_pose(self) -> np.ndarray:
+        """The TCP pose the controller streams now (the plant's, base frame), as a 4x4 transform."""
+        from stiffbayes.backends.ur import ur_pose_to_matrix
+
+        return ur_pose_to_matrix(self.state()["tcp_pose"])
+
     # ------------------------------------------------------------ the log
     def read_log(self) -> list[dict]:
         with open(self.log_path, encoding="utf-8") as f:
@@ -1659,6 +1700,58 @@ class FakeURController:
     def commands(self, name: str | None = None) -> list[dict]:
         """The commands the emulated control script executed (optionally of one name)."""
         return [r for r in self.read_log() if r["kind"] == "command" and (name is None or r["name"] == name)]
+
+
+def control_request(host: str, port: int, op: str, *, timeout: float = 5.0, **kw):
+    """One JSON-lines request to a fake controller's control port; returns its result.
+
+    Raises RuntimeError when the request fails (the fake's error message).
+    """
+    with socket.create_connection((host, port), timeout=timeout) as s:
+        s.sendall((json.dumps({"op": op, **kw}, default=_json_default) + "\n").encode())
+        f = s.makefile("rb")
+        line = f.readline()
+    if not line:
+        raise RuntimeError(f"fake UR control port closed during {op!r}")
+    reply = json.loads(line)
+    if not reply.get("ok"):
+        raise RuntimeError(reply.get("error"))
+    return reply.get("result")
+
+
+class PlantForceRig:
+    """A declared automatic force rig for tests: applies loads to a fake controller's plant.
+
+    ``[hardware.force_rig] driver = "stiffbayes.testing.fake_ur:PlantForceRig"`` with
+    ``host`` (the fake's address) and optionally ``control_port``; the plant must
+    have ``apply_load(table)`` / ``remove_load()`` (:class:`SimPlant`). ``apply(load)``
+    takes a load object of :mod:`stiffbayes.loads` (or its table) and hangs it on the
+    simulated arm; ``remove()`` takes it off. Errors are
+    :class:`~stiffbayes.errors.HardwareError` (what a real rig driver would raise).
+    """
+
+    def __init__(self, host: str, control_port: int = CONTROL_PORT, timeout: float = 5.0):
+        self.host, self.control_port, self.timeout = str(host), int(control_port), float(timeout)
+
+    def _call(self, method, *args):
+        from stiffbayes.errors import HardwareError
+
+        try:
+            return control_request(self.host, self.control_port, "plant_call", timeout=self.timeout, method=method,
+                                   args=list(args), kwargs={})
+        except (OSError, RuntimeError) as exc:
+            raise HardwareError(f"force rig (fake UR plant at {self.host}): {method} failed: {exc}") from None
+
+    def apply(self, load) -> None:
+        from stiffbayes.loads import load_to_dict
+
+        self._call("apply_load", load if isinstance(load, dict) else load_to_dict(load))
+
+    def remove(self) -> None:
+        self._call("remove_load")
+
+    def close(self) -> None:
+        pass
 
 
 # ------------------------------------------------------------------------ CLI
@@ -1672,10 +1765,11 @@ def main(argv=None):
     p.add_argument("--version", default="5.15.0.120394")
     p.add_argument("--control-hz", type=float, default=None)
     p.add_argument("--control-port", type=int, default=CONTROL_PORT)
+    p.add_argument("--time-scale", type=float, default=1.0, help="play motions this many times faster")
     a = p.parse_args(argv)
     cfg = FakeURConfig(host=a.host, log_path=a.log, plant=a.plant, plant_kwargs=json.loads(a.plant_kwargs),
                        version=tuple(int(x) for x in a.version.split(".")), control_hz=a.control_hz,
-                       control_port=a.control_port)
+                       control_port=a.control_port, time_scale=a.time_scale)
     serve(cfg, ready=lambda f: print(f"fake UR controller listening on {cfg.host}", flush=True))
 
 

@@ -1,0 +1,169 @@
+"""CLI commands of the campaign area: campaign run/resume/export, report, demo.
+
+- ``stiffbayes campaign run --config campaign.toml [--store S] [--dry-run] [--armed]``
+- ``stiffbayes campaign resume STORE [--armed]``
+- ``stiffbayes campaign export STORE --out data.csv``
+- ``stiffbayes report post.nc|store.db --out report.html``
+- ``stiffbayes demo [--seed S] [--out DIR]``
+
+Errors a user can cause end in one line on stderr with exit status 2 (``cli.main``).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from ..errors import ConfigurationError
+
+__all__ = ["register", "print_summary"]
+
+campaign_app = typer.Typer(help="Run, resume and export stiffness campaigns.", no_args_is_help=True, add_completion=False)
+
+
+def print_summary(result_or_posterior, *, prob: float = 0.95, target: float | None = None, echo=typer.echo) -> None:
+    """Print the per-joint summary table (k in Nm/rad, interval at ``prob``)."""
+    post = getattr(result_or_posterior, "posterior", result_or_posterior)
+    df = post.summary(prob, warn=False)
+    echo(f"{'joint':>5} {'median [Nm/rad]':>16} {'ci low':>12} {'ci high':>12} {'±rel':>8}  identified")
+    for r in df.itertuples(index=False):
+        mark = ""
+        if target is not None and r.identified:
+            mark = "  ok" if r.rel_halfwidth <= target else "  > target"
+        echo(f"{r.joint:>5} {r.median:>16.5g} {r.ci_low:>12.5g} {r.ci_high:>12.5g} {100 * r.rel_halfwidth:>7.1f}%  "
+             f"{'yes' if r.identified else 'no (prior)'}{mark}")
+    for w in df.attrs.get("warnings", []):
+        echo(f"warning: {w}")
+
+
+def _echo_err(msg: str) -> None:
+    typer.echo(msg, err=True)
+
+
+def _finish(result, prob: float) -> None:
+    typer.echo(f"campaign {result.strategy}: {result.n_experiments} experiments, stopped: {result.stopped_reason}, "
+               f"target ±{100 * result.target:g}% {'reached' if result.reached_target else 'NOT reached'} ({result.wall_s:.1f} s)")
+    if result.unexcitable:
+        typer.echo("joints the rig cannot excite (prior only): " + ", ".join(str(j + 1) for j in result.unexcitable))
+    print_summary(result, prob=prob, target=result.target)
+    typer.echo(f"store: {result.store_path}")
+
+
+@campaign_app.command("run")
+def run_cmd(
+    config: Path = typer.Option(..., "--config", help="campaign TOML (rig, [campaign], [simulation], store) or a rig TOML"),
+    store: Optional[Path] = typer.Option(None, "--store", help="store file (default: the config's 'store')"),
+    strategy: Optional[str] = typer.Option(None, "--strategy", help="adaptive | random | offline | thesis | oracle"),
+    criterion: Optional[str] = typer.Option(None, "--criterion", help="A | D | worst | eig | task"),
+    target: Optional[float] = typer.Option(None, "--target", help="relative half-width to reach (0.10 = ±10 %)"),
+    max_experiments: Optional[int] = typer.Option(None, "--max-experiments", help="budget of measured experiments"),
+    seed: Optional[int] = typer.Option(None, "--seed", help="seed of the proposals"),
+    dry_run: bool = typer.Option(False, "--dry-run", help="print the planned motions without moving anything"),
+    armed: bool = typer.Option(False, "--armed", help="allow a real robot to move (asks for confirmation)"),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="show the progress bar"),
+    report: Optional[Path] = typer.Option(None, "--report", help="also write the HTML report here"),
+) -> None:
+    """Run a new campaign from a config file into its store."""
+    from ..hardware import as_campaign_config, dry_run as _dry_run, run_campaign
+
+    cfg = as_campaign_config(config)
+    if dry_run:
+        over = {k: v for k, v in dict(strategy=strategy, criterion=criterion, max_experiments=max_experiments, seed=seed).items() if v is not None}
+        if over:
+            import dataclasses
+
+            cfg = dataclasses.replace(cfg, settings=cfg.settings.replace(**over))
+        _dry_run(cfg, out=typer.echo)
+        return
+    result = run_campaign(cfg, store, strategy=strategy, criterion=criterion, target=target, max_experiments=max_experiments, seed=seed,
+                          armed=armed, progress=progress, out=_echo_err)
+    _finish(result, cfg.settings.prob)
+    if report is not None:
+        from ..report import write_report
+
+        typer.echo(f"report: {write_report(result, report)}")
+
+
+@campaign_app.command("resume")
+def resume_cmd(
+    store: Path = typer.Argument(..., help="the campaign store"),
+    armed: bool = typer.Option(False, "--armed", help="allow a real robot to move (asks for confirmation)"),
+    max_experiments: Optional[int] = typer.Option(None, "--max-experiments", help="raise the budget"),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="show the progress bar"),
+    report: Optional[Path] = typer.Option(None, "--report", help="also write the HTML report here"),
+) -> None:
+    """Resume a killed or stopped campaign from its store (no completed reading is lost)."""
+    from ..hardware import resume_campaign
+    from ..store import StoreError
+
+    if not store.is_file():
+        raise StoreError(f"{store}: store file not found")
+    result = resume_campaign(store, armed=armed, progress=progress, out=_echo_err, max_experiments=max_experiments)
+    _finish(result, 0.95)
+    if report is not None:
+        from ..report import write_report
+
+        typer.echo(f"report: {write_report(result, report)}")
+
+
+@campaign_app.command("export")
+def export_cmd(
+    store: Path = typer.Argument(..., help="the campaign store"),
+    out: Path = typer.Option(..., "--out", help="table to write (.csv or .parquet); the sidecar .toml goes beside it"),
+) -> None:
+    """Export the measurement table (DESIGN §7) of a store, with its sidecar."""
+    from ..store import export_table
+
+    table, side = export_table(store, out)
+    typer.echo(f"wrote {table} and {side}")
+
+
+def report_cmd(
+    source: Path = typer.Argument(..., help="posterior .nc file or campaign store"),
+    out: Path = typer.Option(..., "--out", help="HTML file to write"),
+    store: Optional[Path] = typer.Option(None, "--store", help="the campaign store of a .nc posterior (poses, history, data)"),
+    prob: float = typer.Option(0.95, "--prob", help="probability of the credible intervals"),
+    title: Optional[str] = typer.Option(None, "--title", help="report title"),
+) -> None:
+    """Write the self-contained HTML report of a posterior or a campaign store."""
+    from ..report import write_report
+
+    typer.echo(f"wrote {write_report(source, out, store=store, prob=prob, title=title)}")
+
+
+def demo_cmd(
+    seed: int = typer.Option(0, "--seed", help="seed of the hidden truth, the noise and the proposals"),
+    out: Path = typer.Option(Path("demo-out"), "--out", help="folder for store.db, posterior.nc, report.html"),
+    max_experiments: int = typer.Option(40, "--max-experiments", help="budget of experiments"),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="show the progress bar"),
+) -> None:
+    """Adaptive campaign on a simulated UR5 with a laser tracker until ±10 % (or 40 experiments)."""
+    from ..campaign import DEMO_DESCRIPTION, demo_config, run_campaign
+    from ..report import write_report
+
+    t0 = time.perf_counter()
+    out.mkdir(parents=True, exist_ok=True)
+    store = out / "store.db"
+    for suffix in ("", "-wal", "-shm"):
+        p = Path(str(store) + suffix)
+        if p.exists():
+            p.unlink()
+    cfg = demo_config(seed, max_experiments=max_experiments)
+    typer.echo(DEMO_DESCRIPTION)
+    result = run_campaign(cfg, store, progress=progress, out=_echo_err)
+    _finish(result, 0.95)
+    post_path = result.posterior.to_netcdf(out / "posterior.nc")
+    rep = write_report(result, out / "report.html", title="stiffbayes demo: adaptive campaign on a simulated UR5",
+                       truth=cfg.simulation["k_true"])
+    typer.echo("simulated truth (hidden from the estimator) [Nm/rad]: " + ", ".join(f"{k:.4g}" for k in cfg.simulation["k_true"]))
+    typer.echo(f"wrote {store}, {post_path}, {rep} in {time.perf_counter() - t0:.1f} s")
+
+
+def register(app: typer.Typer) -> None:
+    """Add the campaign commands to the ``stiffbayes`` app."""
+    app.add_typer(campaign_app, name="campaign")
+    app.command("report")(report_cmd)
+    app.command("demo")(demo_cmd)
