@@ -6,10 +6,11 @@ import json
 import math
 
 import numpy as np
+from typer.core import TyperCommand
 
 from ..errors import ConfigurationError
 
-__all__ = ["parse_vector", "print_json", "to_jsonable"]
+__all__ = ["OneLineCommand", "parse_vector", "print_json", "to_jsonable"]
 
 
 def parse_vector(text: str, name: str, *, n: int | None = None, deg: bool = False) -> np.ndarray:
@@ -42,3 +43,19 @@ def to_jsonable(obj):
 def print_json(obj) -> None:
     """Print ``obj`` as indented JSON on stdout."""
     print(json.dumps(to_jsonable(obj), indent=2))
+
+
+class OneLineCommand(TyperCommand):
+    """A command whose usage errors (bad option, missing value) are one-line errors (exit 2).
+
+    ``cli.main`` already turns usage errors into one line; this keeps them one line
+    also when a command is invoked through typer's test runner or another entry point.
+    """
+
+    def parse_args(self, ctx, args):
+        try:
+            return super().parse_args(ctx, args)
+        except Exception as exc:
+            if hasattr(exc, "format_message") and getattr(exc, "exit_code", None) == 2:
+                raise ConfigurationError(f"stiffbayes {self.name}: {exc.format_message()}") from None
+            raise

@@ -27,27 +27,14 @@ from typing import List, Optional
 
 import numpy as np
 import typer
-from typer.core import TyperCommand
 
 from ..errors import ConfigurationError
-from ._common import parse_vector
+from ._common import OneLineCommand, parse_vector
 
 __all__ = ["register", "parse_load", "SENSOR_CHOICES"]
 
 SENSOR_CHOICES = ("point", "pose", "wire", "dial", "encoders")
 _SENSOR_NAMES = {"point": "tracker", "pose": "pose", "wire": "wire", "dial": "dial", "encoders": "encoders"}
-
-
-class _OneLineCommand(TyperCommand):
-    """Turn click's usage errors (bad option, missing value) into one-line errors (exit 2)."""
-
-    def parse_args(self, ctx, args):
-        try:
-            return super().parse_args(ctx, args)
-        except Exception as exc:
-            if hasattr(exc, "format_message") and getattr(exc, "exit_code", None) == 2:
-                raise ConfigurationError(f"stiffbayes {self.name}: {exc.format_message()}") from None
-            raise
 
 
 def parse_load(spec: str):
@@ -198,4 +185,4 @@ def simulate(
 
 def register(app: typer.Typer) -> None:
     """Add this area's commands to ``app``."""
-    app.command("simulate", cls=_OneLineCommand)(simulate)
+    app.command("simulate", cls=OneLineCommand)(simulate)

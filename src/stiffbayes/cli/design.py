@@ -14,26 +14,13 @@ from pathlib import Path
 
 import numpy as np
 import typer
-from typer.core import TyperCommand
 
 from ..errors import ConfigurationError
-from ._common import print_json
+from ._common import OneLineCommand, print_json
 
 __all__ = ["register", "design_command"]
 
 CRITERION_CHOICES = ("A", "D", "eig", "worst", "task")
-
-
-class _OneLineCommand(TyperCommand):
-    """Turn click's usage errors (bad option, missing value) into one-line errors (exit 2)."""
-
-    def parse_args(self, ctx, args):
-        try:
-            return super().parse_args(ctx, args)
-        except Exception as exc:
-            if hasattr(exc, "format_message") and getattr(exc, "exit_code", None) == 2:
-                raise ConfigurationError(f"stiffbayes {self.name}: {exc.format_message()}") from None
-            raise
 
 
 def _positive_int(value: int, name: str) -> int:
@@ -91,4 +78,4 @@ def design_command(
 
 def register(app: typer.Typer) -> None:
     """Add this area's commands to ``app``."""
-    app.command("design", cls=_OneLineCommand)(design_command)
+    app.command("design", cls=OneLineCommand)(design_command)

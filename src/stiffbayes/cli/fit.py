@@ -35,29 +35,16 @@ from typing import Optional
 
 import numpy as np
 import typer
-from typer.core import TyperCommand
 
 from .._io import atomic_write
 from ..errors import ConfigurationError, DataError
-from ._common import print_json, to_jsonable
+from ._common import OneLineCommand, print_json, to_jsonable
 
 __all__ = ["register", "fit_command", "summary_command", "classical_to_dict", "BAYES_METHODS", "CLASSICAL_METHODS"]
 
 BAYES_METHODS = ("nuts", "emcee", "laplace", "exact-linear")
 CLASSICAL_METHODS = ("dumas", "developed")
 _KIND_ATTR = "stiffbayes_kind"
-
-
-class _OneLineCommand(TyperCommand):
-    """Turn click's usage errors (bad option, missing value) into one-line errors (exit 2)."""
-
-    def parse_args(self, ctx, args):
-        try:
-            return super().parse_args(ctx, args)
-        except Exception as exc:
-            if hasattr(exc, "format_message") and getattr(exc, "exit_code", None) == 2:
-                raise ConfigurationError(f"stiffbayes {self.name}: {exc.format_message()}") from None
-            raise
 
 
 def _prob(text: str) -> float:
@@ -332,6 +319,6 @@ def summary_command(
 
 def register(app: typer.Typer) -> None:
     """Add this area's commands to ``app``."""
-    app.command("fit", cls=_OneLineCommand)(fit_command)
-    app.command("summary", cls=_OneLineCommand)(summary_command)
+    app.command("fit", cls=OneLineCommand)(fit_command)
+    app.command("summary", cls=OneLineCommand)(summary_command)
 
