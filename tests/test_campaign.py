@@ -282,10 +282,14 @@ def test_config_errors_name_file_and_key(tmp_path, capsys):
     assert len(err) == 1 and "unknown key 'budget'" in err[0]
     with pytest.raises(ConfigurationError, match="strategy"):
         C.CampaignSettings(strategy="greedy")
+    # a real-robot rig whose sensor has no serial device is refused before anything connects
     hw = {**RIG, "hardware": {"robot": "ur", "host": "127.0.0.1"}}
     cfg = C.CampaignConfig(rig=rig_from_dict(hw, where="ur rig"), settings=C.CampaignSettings(**SETTINGS))
-    with pytest.raises(ConfigurationError, match="register_hardware"):
+    with pytest.raises(ConfigurationError, match=r"ur rig \[hardware\]: rig sensor 'tracker' has no serial device"):
         C.make_backends(cfg, np.zeros(6))
+    # an unknown robot kind is refused where the rig is read
+    with pytest.raises(ConfigurationError, match=r"kuka rig \[hardware\]: key 'robot' must be one of"):
+        rig_from_dict({**RIG, "hardware": {"robot": "kuka", "host": "127.0.0.1"}}, where="kuka rig")
 
 
 def test_dry_run_prints_fixed_plans_without_a_store(tmp_path, capsys):

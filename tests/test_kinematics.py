@@ -199,3 +199,15 @@ def test_bad_q_raises_naming_the_argument():
     # traced q: the shape check still applies under jit
     with pytest.raises(sb.StiffbayesError, match="last dimension must be 6"):
         jax.jit(lambda qq: sb.fk(robot, qq))(jnp.zeros(4))
+
+
+def test_large_batches_take_the_blocked_path_unchanged():
+    """Batches over one block (2048) run blocked; results equal the per-configuration chain."""
+    robot = sb.load_robot("ur5")
+    q = np.random.default_rng(7).uniform(-np.pi, np.pi, (2049 + 1000, 6))
+    j_all = np.asarray(sb.jacobian_base(robot, q))
+    t_all = np.asarray(sb.fk(robot, q))
+    idx = [0, 2047, 2048, 2049, 3048]
+    for i in idx:
+        np.testing.assert_allclose(j_all[i], np.asarray(sb.jacobian_base(robot, q[i])), atol=1e-13)
+        np.testing.assert_allclose(t_all[i], np.asarray(sb.fk(robot, q[i])), atol=1e-13)
