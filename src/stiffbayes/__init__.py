@@ -100,6 +100,21 @@ _LAZY = {
     "CRITERIA": "design",
     "CampaignStore": "store",
     "export_table": "store",
+    # inference and posteriors
+    "fit": "inference",
+    "laplace_start": "inference",
+    "laplace_update": "inference",
+    "Posterior": "posterior",
+    "Prior": "priors",
+    "default_prior": "priors",
+    "stiffness_model": "model",
+    # campaigns, report, real rigs
+    "run_campaign": "campaign",
+    "resume_campaign": "campaign",
+    "CampaignResult": "campaign",
+    "write_report": "report",
+    "URRobot": "backends.ur",
+    "SerialSensor": "backends.serial_sensor",
 }
 
 __all__ = [
