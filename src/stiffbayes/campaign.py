@@ -85,6 +85,7 @@ __all__ = [
     "OperatorLoadHandler",
     "Backends",
     "register_hardware",
+    "as_campaign_config",
     "make_backends",
     "load_campaign_config",
     "campaign_config_from_dict",
@@ -1088,7 +1089,12 @@ def _netcdf_bytes(posterior) -> bytes:
         return p.read_bytes()
 
 
-def _as_config(config_or_rig) -> CampaignConfig:
+def as_campaign_config(config_or_rig) -> CampaignConfig:
+    """A CampaignConfig from a config, a Rig, a dict, or a campaign / rig TOML path.
+
+    A TOML file with a ``rig`` key is a campaign file; otherwise it is read as a rig
+    file with default campaign settings.
+    """
     from .rig import Rig, load_rig
 
     if isinstance(config_or_rig, CampaignConfig):
@@ -1101,8 +1107,11 @@ def _as_config(config_or_rig) -> CampaignConfig:
         p = Path(config_or_rig)
         if not p.is_file():
             raise ConfigurationError(f"{p}: file not found")
-        doc = tomllib.loads(p.read_text()) if p.suffix == ".toml" else None
-        if doc is not None and "rig" in doc:
+        try:
+            is_campaign = "rig" in tomllib.loads(p.read_text())
+        except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
+            is_campaign = True  # let the campaign loader name the problem
+        if is_campaign:
             return load_campaign_config(p)
         rig = load_rig(p)
         return CampaignConfig(rig=rig, simulation=simulation_from_dict({}, rig.robot, "simulation"), source=str(p))
@@ -1158,7 +1167,7 @@ def run_campaign(
     """
     from .store import CampaignStore, StoreError
 
-    config = _as_config(config_or_rig)
+    config = as_campaign_config(config_or_rig)
     cs = config.settings.replace(strategy=strategy, criterion=criterion, target=target, max_experiments=max_experiments, seed=seed, **settings)
     sim = config.simulation if simulation is None else simulation_from_dict(simulation, config.rig.robot, "argument 'simulation'")
     config = dataclasses.replace(config, settings=cs, simulation=sim, prior=prior if prior is not None else config.prior)
@@ -1230,7 +1239,7 @@ def dry_run(config_or_rig, *, n: int | None = None, strategy: str | None = None,
     """
     from .priors import default_prior
 
-    config = _as_config(config_or_rig)
+    config = as_campaign_config(config_or_rig)
     if strategy is not None:
         config = dataclasses.replace(config, settings=config.settings.replace(strategy=strategy))
     rig, s = config.rig, config.settings

@@ -667,31 +667,6 @@ def _resolve(spec: str, where: str):
     return obj
 
 
-def as_campaign_config(config_or_rig):
-    """A CampaignConfig from a config, a Rig, or a campaign / rig TOML path (default settings)."""
-    import tomllib
-
-    from .campaign import CampaignConfig, load_campaign_config
-    from .rig import Rig, load_rig
-
-    if isinstance(config_or_rig, CampaignConfig):
-        return config_or_rig
-    if isinstance(config_or_rig, Rig):
-        return CampaignConfig(rig=config_or_rig, source=config_or_rig.source)
-    if isinstance(config_or_rig, (str, Path)):
-        p = Path(config_or_rig)
-        try:
-            is_campaign = "rig" in tomllib.loads(p.read_text())
-        except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
-            is_campaign = True  # let the loader name the problem
-        if is_campaign:
-            return load_campaign_config(p)
-        rig = load_rig(p)
-        return CampaignConfig(rig=rig, source=rig.source)
-    raise ConfigurationError(f"argument 'config': expected a CampaignConfig, a Rig or a campaign / rig TOML path, got "
-                             f"{type(config_or_rig).__name__}")
-
-
 def build_backends(config, home=None, *, armed: bool = True, confirmed: bool = False, confirm=None, prompt=None, out=None):
     """The :class:`stiffbayes.campaign.Backends` of a campaign config's rig.
 
@@ -707,7 +682,7 @@ def build_backends(config, home=None, *, armed: bool = True, confirmed: bool = F
     from .backends.serial_sensor import SerialSensor
     from .backends.ur import URRobot
 
-    cfg = as_campaign_config(config)
+    cfg = _campaign.as_campaign_config(config)
     rig = cfg.rig
     hw = HardwareConfig.from_rig(rig)
     if not hw.is_real:  # needs the config's [simulation] (the hidden truth)
@@ -843,7 +818,7 @@ def dry_run(config, *, n: int | None = None, strategy: str | None = None, q_now=
     from . import campaign as _campaign
     from .backends.ur import movej_duration
 
-    cfg = as_campaign_config(config)
+    cfg = _campaign.as_campaign_config(config)
     rig, s = cfg.rig, cfg.settings
     hw = HardwareConfig.from_rig(rig)
     env = rig.envelope
@@ -961,7 +936,7 @@ def run_campaign(config, store_path=None, *, armed: bool = False, confirm=None, 
     """
     from . import campaign as _campaign
 
-    cfg = as_campaign_config(config)
+    cfg = _campaign.as_campaign_config(config)
     hw = HardwareConfig.from_rig(cfg.rig)
     if not hw.is_real:  # the simulator: the campaign module builds it (and its hidden truth)
         return _campaign.run_campaign(config, store_path, armed=armed, progress=progress, out=out, **overrides)

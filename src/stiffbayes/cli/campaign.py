@@ -67,7 +67,8 @@ def run_cmd(
     report: Optional[Path] = typer.Option(None, "--report", help="also write the HTML report here"),
 ) -> None:
     """Run a new campaign from a config file into its store."""
-    from ..hardware import as_campaign_config, dry_run as _dry_run, run_campaign
+    from ..campaign import as_campaign_config
+    from ..hardware import dry_run as _dry_run, run_campaign
 
     cfg = as_campaign_config(config)
     if dry_run:
