@@ -115,8 +115,9 @@ class Sensor(eqx.Module):
     kind: ClassVar[str] = ""
 
     @property
-    def n_components(self) -> int:  # pragma: no cover - overridden
-        raise NotImplementedError
+    def n_components(self) -> int:  # pragma: no cover - overridden by every concrete sensor
+        raise TypeError(f"{type(self).__name__} is abstract: use PoseTracker, PointTracker, WirePotentiometer, "
+                        "DialGauge or JointEncoders")
 
 
 class PoseTracker(Sensor):
