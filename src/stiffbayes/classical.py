@@ -285,22 +285,7 @@ def dumas(dataset) -> ClassicalResult:
         source = "none"
         notes.append("as many unknowns as readings and no σ: no residual to estimate the covariance")
     _identification_notes(notes, identified, zero, tau, arr)
-    x, cov = _mask(x, cov, identified)
-    k, sd = _stiffness_from_compliance(x, cov)
-    _sign_notes(notes, x, identified)
-    return ClassicalResult(
-        method="dumas",
-        stiffness=_frozen(k),
-        stiffness_sd=_frozen(sd),
-        compliance=_frozen(x),
-        compliance_cov=_frozen(cov),
-        residuals=_frozen(resid),
-        identified=_frozen_bool(identified),
-        notes=tuple(notes),
-        per_test_stiffness=_frozen(np.zeros((0, n))),
-        sigma_source=source,
-        dof=int(dof),
-    )
+    return _result("dumas", x, cov, identified, notes, resid, np.zeros((0, n)), source, dof)
 
 
 def _groups(arr, n):
@@ -415,11 +400,16 @@ def developed(dataset) -> ClassicalResult:
     rest = ~identified & ~blind_any & ~no_torque_any
     if np.any(rest):
         notes.append(f"joint(s) {_joint_list(rest)}: the tests' sensor rows are rank deficient (eq. 121 system singular): not identified")
+    return _result("developed", x, cov, identified, notes, resid, per_test_k, source, dof_total)
+
+
+def _result(method, x, cov, identified, notes, resid, per_test_k, source, dof) -> ClassicalResult:
+    """Mask the unidentified joints, turn compliances into stiffness (delta method), freeze."""
     x, cov = _mask(x, cov, identified)
     k, sd = _stiffness_from_compliance(x, cov)
     _sign_notes(notes, x, identified)
     return ClassicalResult(
-        method="developed",
+        method=method,
         stiffness=_frozen(k),
         stiffness_sd=_frozen(sd),
         compliance=_frozen(x),
@@ -429,7 +419,7 @@ def developed(dataset) -> ClassicalResult:
         notes=tuple(notes),
         per_test_stiffness=_frozen(per_test_k),
         sigma_source=source,
-        dof=int(dof_total),
+        dof=int(dof),
     )
 
 
