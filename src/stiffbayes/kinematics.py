@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
+from . import _native
 from .errors import ConfigurationError, UnreachableError
 from .robot import Robot
 from .transforms import pose_error, skew
@@ -299,17 +300,18 @@ def _qaxis(quat):
     return [2.0 * (x * z + w * y), 2.0 * (y * z - w * x), 1.0 - 2.0 * (x * x + y * y)]
 
 
-def _chain_t(robot: Robot, q_t, emit):
+def _chain_t(cst: _ChainConstants, offsets, q_t, emit):
     r"""Run the chain on batch-last joint angles ``q_t`` (n, K).
 
-    ``emit(quat, p)`` gives the per-joint rows to collect (quat: the 4 rows of the
-    quaternion of G_i, p: the 3 rows of the origin p_i). Returns (quat_tcp, p_tcp,
-    emitted), where ``emitted`` is a tuple of (n, K) arrays and the TCP rotation is
-    R(quat_tcp) (eq. 7 of seed 000; eq. 49-50 for the Jacobian columns).
+    ``cst`` are the chain constants of the robot (:func:`_chain_constants`), ``offsets``
+    its joint offsets (n,). ``emit(quat, p)`` gives the per-joint rows to collect (quat:
+    the 4 rows of the quaternion of G_i, p: the 3 rows of the origin p_i). Returns
+    (quat_tcp, p_tcp, emitted), where ``emitted`` is a tuple of (n, K) arrays and the TCP
+    rotation is R(quat_tcp) (eq. 7 of seed 000; eq. 49-50 for the Jacobian columns).
+    The compiled kernel ``_kinematics_cpu.cc`` repeats this arithmetic in C++.
     """
-    cst = _chain_constants(robot)
     n, k = q_t.shape
-    half = jnp.concatenate([(q_t + robot.offsets[:, None]) * 0.5, jnp.zeros((1, k), q_t.dtype)], 0)
+    half = jnp.concatenate([(q_t + offsets[:, None]) * 0.5, jnp.zeros((1, k), q_t.dtype)], 0)
     sh, ch = _sincos(half)  # (n+1, K); the tool step has angle 0 (sin 0 = 0, cos 0 = 1 exactly)
     one = jnp.ones((k,), q_t.dtype)
     zero = jnp.zeros((k,), q_t.dtype)
@@ -323,25 +325,25 @@ def _chain_t(robot: Robot, q_t, emit):
         return tuple(quat) + tuple(p), tuple(emit(quat, p))
 
     state, ys = jax.lax.scan(step, (one, zero, zero, zero, zero, zero, zero), (cst.a, cst.a_rz, cst.t, ch, sh))
-    return list(state[:4]), list(state[4:]), tuple(y[:n] for y in ys), cst
+    return list(state[:4]), list(state[4:]), tuple(y[:n] for y in ys)
 
 
-def _jacobian_rows_t(robot: Robot, q_t):
+def _jacobian_rows_t(cst, offsets, q_t):
     """Rows of the base-frame Jacobian: (v rows (3 × (n, K)), ω rows (3 × (n, K)), quat_tcp)."""
-    quat_tcp, p_tcp, ys, _ = _chain_t(robot, q_t, lambda quat, p: _qaxis(quat) + p)
+    quat_tcp, p_tcp, ys = _chain_t(cst, offsets, q_t, lambda quat, p: _qaxis(quat) + p)
     z, p = ys[:3], ys[3:]
     d = [p_tcp[j][None, :] - p[j] for j in range(3)]
     v = [z[1] * d[2] - z[2] * d[1], z[2] * d[0] - z[0] * d[2], z[0] * d[1] - z[1] * d[0]]
     return v, list(z), quat_tcp
 
 
-def _jacobian_t(robot: Robot, q_t):
-    v, w, _ = _jacobian_rows_t(robot, q_t)
+def _jacobian_t(cst, offsets, q_t):
+    v, w, _ = _jacobian_rows_t(cst, offsets, q_t)
     return jnp.transpose(jnp.stack(v + w), (2, 0, 1))  # (K, 6, n)
 
 
-def _jacobian_tool_t(robot: Robot, q_t):
-    v, w, quat_tcp = _jacobian_rows_t(robot, q_t)
+def _jacobian_tool_t(cst, offsets, q_t):
+    v, w, quat_tcp = _jacobian_rows_t(cst, offsets, q_t)
     r = _qmatrix(quat_tcp)  # J_tool = diag(R^T, R^T) J_base
     rt = lambda x: [r[0][j][None] * x[0] + r[1][j][None] * x[1] + r[2][j][None] * x[2] for j in range(3)]
     return jnp.transpose(jnp.stack(rt(v) + rt(w)), (2, 0, 1))
@@ -354,13 +356,13 @@ def _homogeneous_t(rows, p):
     return jnp.stack([jnp.stack(rows[i] + [p[i]]) for i in range(3)] + [jnp.stack([zero, zero, zero, one])])
 
 
-def _fk_t(robot: Robot, q_t):
-    quat, p, _, _ = _chain_t(robot, q_t, lambda quat, p: ())
+def _fk_t(cst, offsets, q_t):
+    quat, p, _ = _chain_t(cst, offsets, q_t, lambda quat, p: ())
     return jnp.transpose(_homogeneous_t(_qmatrix(quat), p), (2, 0, 1))  # (K, 4, 4)
 
 
-def _joint_frames_t(robot: Robot, q_t):
-    _, _, ys, cst = _chain_t(robot, q_t, lambda quat, p: list(quat) + list(p))
+def _joint_frames_t(cst, offsets, q_t):
+    _, _, ys = _chain_t(cst, offsets, q_t, lambda quat, p: list(quat) + list(p))
     g = _qmatrix(ys[:4])  # rotation of G_i, entries (n, K)
     u = cst.u
     # F_i = G_i U_i^T
@@ -369,27 +371,43 @@ def _joint_frames_t(robot: Robot, q_t):
     return jnp.transpose(_homogeneous_t(rows, list(ys[4:])), (3, 2, 0, 1))  # (K, n, 4, 4)
 
 
-def _batched(core):
-    """Jitted map of ``core(robot, q_t (n, K)) -> (K, ...)`` over the leading dimensions of q.
+def _blocked(core, cst, offsets, flat):
+    """``core(cst, offsets, q_t (n, K)) -> (K, ...)`` over the rows of ``flat`` (B, n).
 
-    Batches of more than _CHUNK configurations run in blocks (lax.fori_loop, each
-    block written into the result with dynamic_update_slice).
+    Batches of more than _CHUNK configurations run in blocks (lax.fori_loop, each block
+    written into the result with dynamic_update_slice; the last block is shifted back
+    to end at B, recomputing a few configurations rather than padding).
+    """
+    b, n = flat.shape
+    if b <= _CHUNK:
+        return core(cst, offsets, flat.T)
+    n_blocks = -(-b // _CHUNK)
+    out_shape = jax.eval_shape(lambda qq: core(cst, offsets, qq.T), jax.ShapeDtypeStruct((_CHUNK, n), flat.dtype))
+
+    def body(i, out):
+        start = jnp.minimum(i * _CHUNK, b - _CHUNK)
+        block = jax.lax.dynamic_slice_in_dim(flat, start, _CHUNK, 0)
+        return jax.lax.dynamic_update_slice_in_dim(out, core(cst, offsets, block.T), start, 0)
+
+    return jax.lax.fori_loop(0, n_blocks, body, jnp.zeros((b,) + out_shape.shape[1:], out_shape.dtype))
+
+
+def _batched(core, *, native=None):
+    """Jitted map of a batch-last core over the leading dimensions of q.
+
+    The chain constants are computed once per call (outside the block loop).
+    ``native(robot, cst, flat)``, when given and it returns an array rather than None,
+    replaces the JAX core (the compiled Jacobian kernel).
     """
 
     @jax.jit
     def run_flat(robot: Robot, flat):
-        b, n = flat.shape
-        if b <= _CHUNK:
-            return core(robot, flat.T)
-        n_blocks = -(-b // _CHUNK)
-        out_shape = jax.eval_shape(lambda qq: core(robot, qq.T), jax.ShapeDtypeStruct((_CHUNK, n), flat.dtype))
-
-        def body(i, out):
-            start = jnp.minimum(i * _CHUNK, b - _CHUNK)  # the last block ends at b
-            block = jax.lax.dynamic_slice_in_dim(flat, start, _CHUNK, 0)
-            return jax.lax.dynamic_update_slice_in_dim(out, core(robot, block.T), start, 0)
-
-        return jax.lax.fori_loop(0, n_blocks, body, jnp.zeros((b,) + out_shape.shape[1:], out_shape.dtype))
+        cst = _chain_constants(robot)
+        if native is not None:
+            out = native(robot, cst, flat)
+            if out is not None:
+                return out
+        return _blocked(core, cst, robot.offsets, flat)
 
     def run(robot: Robot, q):
         batch = q.shape[:-1]
@@ -399,9 +417,54 @@ def _batched(core):
     return run
 
 
+# The compiled kernel (``_native``) for the Jacobian's value on the CPU: a custom_vmap
+# sends vmapped robots (batched chain constants) to the JAX core and folds a vmapped q
+# into the kernel's batch; a custom_jvp takes every derivative from the JAX core; and
+# platform_dependent keeps other backends on the JAX core.
+def _jacobian_jax(flat, offsets, a, a_rz, t):
+    return _blocked(_jacobian_t, _ChainConstants(a, a_rz, t, None), offsets, flat)
+
+
+@jax.custom_batching.custom_vmap
+def _jacobian_kernel(flat, offsets, a, a_rz, t):
+    return _native.jacobian_base_call(flat, offsets, a, a_rz, t)
+
+
+@_jacobian_kernel.def_vmap
+def _jacobian_kernel_vmap(axis_size, in_batched, flat, offsets, a, a_rz, t):
+    if any(in_batched[1:]):  # one robot per batch element: the JAX core
+        args = (flat, offsets, a, a_rz, t)
+        bcast = [x if b else jnp.broadcast_to(x, (axis_size,) + x.shape) for x, b in zip(args, in_batched)]
+        return jax.vmap(_jacobian_any_jax)(*bcast), True
+    return _jacobian_kernel(flat, offsets, a, a_rz, t), True  # q's batch axis is leading: more rows
+
+
+def _jacobian_any_jax(flat, offsets, a, a_rz, t):
+    shape = flat.shape
+    out = _jacobian_jax(flat.reshape((-1, shape[-1])), offsets, a, a_rz, t)
+    return out.reshape(shape[:-1] + out.shape[1:])
+
+
+@jax.custom_jvp
+def _jacobian_fast(flat, offsets, a, a_rz, t):
+    return jax.lax.platform_dependent(flat, offsets, a, a_rz, t, cpu=_jacobian_kernel, default=_jacobian_any_jax)
+
+
+@_jacobian_fast.defjvp
+def _jacobian_fast_jvp(primals, tangents):
+    _, tangent = jax.jvp(_jacobian_any_jax, primals, tangents)
+    return _jacobian_fast(*primals), tangent
+
+
+def _jacobian_native(robot: Robot, cst: _ChainConstants, flat):
+    if robot.n_joints > _native.MAX_JOINTS or not _native.available():
+        return None
+    return _jacobian_fast(flat, robot.offsets, cst.a, cst.a_rz, cst.t)
+
+
 _joint_frames_b = _batched(_joint_frames_t)
 _fk_b = _batched(_fk_t)
-_jacobian_b = _batched(_jacobian_t)
+_jacobian_b = _batched(_jacobian_t, native=_jacobian_native)
 _jacobian_tool_b = _batched(_jacobian_tool_t)
 
 
