@@ -1,15 +1,19 @@
 """Throughput of the batched, jitted kinematics against pinocchio in a Python loop.
 
-    .venv/bin/python experiments/kinematics_benchmark.py [--n 100000] [--n-pin 10000] [--repeats 7] [--runs 3]
+    .venv/bin/python experiments/kinematics_benchmark.py [--n 100000] [--n-pin 10000] [--repeats 15] [--runs 3]
 
 stiffbayes: the public ``jacobian_base(ur5, q)`` (the target), ``fk`` and
 ``joint_frames`` on ``n`` random UR5 configurations in one call each, exactly as a
 user calls them (NumPy input, jitted internally), timed after a warm-up call, best of
-``repeats``. pinocchio, for each of ``n_pin`` of the same configurations in a Python
-loop (the way it is called from Python), best of ``repeats``:
+``repeats``. ``jacobian_base`` runs the compiled kernel (``_kinematics_cpu``) when it
+is built; ``jacobian_base_jax_core`` times the pure-JAX core it replaces (what runs
+without the kernel, and what gives the derivatives) in the same run. pinocchio, for
+each of ``n_pin`` of the same configurations in a Python loop (the way it is called
+from Python), best of ``repeats``:
 
-* Jacobian: ``computeJointJacobians`` + ``updateFramePlacements`` +
-  ``getFrameJacobian(LOCAL_WORLD_ALIGNED)`` at the TCP frame (issue 2),
+* Jacobian: ``computeJointJacobians`` + ``getFrameJacobian(LOCAL_WORLD_ALIGNED)`` at
+  the TCP frame (issue 2; ``getFrameJacobian`` places the frame itself, so
+  ``updateFramePlacements`` is not needed and is not timed),
 * fk: ``framesForwardKinematics`` + ``oMf[tcp]``,
 * joint frames: ``forwardKinematics`` + ``oMi[1..n]``.
 
@@ -42,6 +46,8 @@ import jax  # noqa: E402
 import pinocchio as pin  # noqa: E402
 
 import stiffbayes as sb  # noqa: E402
+from stiffbayes import _native  # noqa: E402
+from stiffbayes import kinematics as kin  # noqa: E402
 from pin_oracle import pinocchio_model  # noqa: E402
 
 
@@ -56,6 +62,13 @@ def _best(fn, repeats):
     return min(walls), min(cpus)
 
 
+def _cpu_flag(flag):
+    try:
+        return flag in Path("/proc/cpuinfo").read_text().split()
+    except OSError:
+        return None
+
+
 def _spread(values):
     return {"median": statistics.median(values), "min": min(values), "max": max(values), "runs": values}
 
@@ -64,7 +77,7 @@ def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=100_000)
     ap.add_argument("--n-pin", type=int, default=10_000)
-    ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--repeats", type=int, default=15)
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--out", default=str(ROOT / "experiments" / "results" / "kinematics_benchmark.json"))
     args = ap.parse_args(argv)
@@ -87,7 +100,6 @@ def main(argv=None) -> dict:
     def pin_jacobian():
         for k in range(n_pin):
             pin.computeJointJacobians(model, data, sub[k])
-            pin.updateFramePlacements(model, data)
             out_j[k] = pin.getFrameJacobian(model, data, fid, lwa)
 
     def pin_fk():
@@ -101,8 +113,17 @@ def main(argv=None) -> dict:
             for i in range(n_joints):
                 out_f[k, i] = data.oMi[i + 1].homogeneous
 
+    @jax.jit
+    def core(robot, q):
+        cst = kin._chain_constants(robot)
+        return kin._jacobian_any_jax(q, robot.offsets, cst.a, cst.a_rz, cst.t)
+
+    def jax_core(robot, q):  # the public function's path without the kernel (same checks)
+        return core(kin._shared(robot), kin._check_q(robot, q))
+
     cases = {
         "jacobian_base": (sb.jacobian_base, pin_jacobian, out_j),
+        "jacobian_base_jax_core": (jax_core, pin_jacobian, out_j),
         "fk": (sb.fk, pin_fk, out_t),
         "joint_frames": (sb.joint_frames, pin_frames, out_f),
     }
@@ -166,6 +187,9 @@ def main(argv=None) -> dict:
         "target_speedup": 10.0,
         "target_max_difference": 1e-12,
         "meets_targets": bool(jac["speedup_wall"]["median"] >= 10.0 and jac["max_abs_difference"] <= 1e-12),
+        "native_kernel": _native.available(),
+        "cpu_avx512f": _cpu_flag("avx512f"),
+        "cpu_avx2": _cpu_flag("avx2"),
         "cpu_count": os.cpu_count(),
         "load_average_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
         "platform": platform.platform(),
