@@ -17,7 +17,7 @@ import stiffbayes  # noqa: F401  (float64)
 from stiffbayes import campaign as C
 from stiffbayes.errors import ConfigurationError, HardwareError, SafetyError
 from stiffbayes.rig import rig_from_dict
-from stiffbayes.store import CampaignStore, export_table, integrity_check
+from stiffbayes.store import CampaignStore, StoreError, export_table, integrity_check
 
 # two sensors, so that an experiment has two reading transactions (a kill can fall between)
 RIG = {
@@ -119,6 +119,34 @@ def test_every_measured_pose_was_a_safe_route(done):
     assert np.all(np.asarray(pose_ok(rig.robot, rig.envelope, q)[0]))
     for qi in q:  # each pose is reachable straight from home (the pool's guarantee)
         check_motion(rig.robot, rig.envelope, home, qi, 0.5, 1.0, 0.0)
+
+
+def test_second_session_on_a_store_is_refused(done, capsys):
+    """While one process runs a session on a store, a resume elsewhere is refused before
+    it touches the store (it would command the robot from two processes)."""
+    from test_store import _holder
+
+    from stiffbayes.cli import main
+
+    cfg, res, path = done
+    with CampaignStore(path, create=False) as st:
+        before = (st.campaign()["status"], st.campaign()["updated"], len(st.readings()))
+    proc = _holder(path)
+    try:
+        with pytest.raises(StoreError, match=rf"another campaign session \(pid {proc.pid}\)"):
+            C.resume_campaign(path, progress=False)
+        with pytest.raises(SystemExit) as exc:
+            main(["campaign", "resume", str(path)])
+        assert exc.value.code == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and f"pid {proc.pid}" in err[0]
+        with pytest.raises(StoreError, match="another campaign session"):
+            C.run_campaign(cfg, path, progress=False)
+    finally:
+        proc.kill()
+        proc.wait()
+    with CampaignStore(path, create=False) as st:
+        assert (st.campaign()["status"], st.campaign()["updated"], len(st.readings())) == before
 
 
 def test_interrupted_experiment_is_redone_never_half_used(tmp_path):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import sqlite3
 
 import numpy as np
@@ -250,3 +251,59 @@ def test_errors_name_the_path(tmp_path):
     holder.close()
     assert store.add_experiment(np.zeros(6)) == 0
     store.close()
+
+
+# ---------------------------------------------------------------- session lock
+_HOLD = """
+import sys, time
+from stiffbayes.store import session_lock
+with session_lock(sys.argv[1]):
+    print("held", flush=True)
+    time.sleep(600)
+"""
+
+
+def _holder(store_path):
+    """Another process holding the store's session lock (killed by the caller)."""
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen([sys.executable, "-c", _HOLD, str(store_path)], stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "held"
+    return proc
+
+
+def _other_process_refused(store_path) -> bool:
+    import subprocess
+    import sys
+
+    code = ("import sys\nfrom stiffbayes.store import session_lock, StoreError\n"
+            "try:\n    with session_lock(sys.argv[1]): pass\nexcept StoreError as e:\n    print(e); sys.exit(3)\n")
+    out = subprocess.run([sys.executable, "-c", code, str(store_path)], capture_output=True, text=True, timeout=120)
+    return out.returncode == 3 and "another campaign session" in out.stdout
+
+
+def test_session_lock_one_process_at_a_time_released_by_death(tmp_path):
+    import signal
+
+    from stiffbayes.store import lock_path, session_lock
+
+    path = tmp_path / "c.db"
+    proc = _holder(path)
+    try:
+        assert lock_path(path).read_text().strip() == str(proc.pid)
+        with pytest.raises(StoreError, match=rf"c\.db: another campaign session \(pid {proc.pid}\) is running"):
+            with session_lock(path):
+                pass
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    # the kernel dropped the dead holder's lock: no stale-lock cleanup needed
+    with session_lock(path):
+        with session_lock(path):  # re-entrant in the holding process
+            assert lock_path(path).read_text().strip() == str(os.getpid())
+        assert _other_process_refused(path)  # still held after the inner exit
+    assert lock_path(path).read_text() == ""  # released: no pid left behind
+    proc = _holder(path)  # and another process can take it now
+    proc.kill()
+    proc.wait()

@@ -935,6 +935,7 @@ def run_campaign(config, store_path=None, *, armed: bool = False, confirm=None, 
     controller (or the operator), reconnects and resumes it from the store.
     """
     from . import campaign as _campaign
+    from .store import session_lock
 
     cfg = _campaign.as_campaign_config(config)
     hw = HardwareConfig.from_rig(cfg.rig)
@@ -943,13 +944,14 @@ def run_campaign(config, store_path=None, *, armed: bool = False, confirm=None, 
     path = store_path if store_path is not None else cfg.store
     if path is None:
         raise ConfigurationError("run_campaign: no store path (argument 'store_path' or the config's 'store')")
-    if armed:
-        confirm_armed(cfg.rig, hw, confirm)
-    backends = build_backends(cfg, armed=armed, confirmed=armed, prompt=prompt, out=out or _say_default)
-    first = lambda b: _campaign.run_campaign(cfg, path, backends=b, armed=armed, progress=progress, out=out,  # noqa: E731
-                                             **overrides)
-    return _drive(first, path, cfg, hw, armed=armed, prompt=prompt, out=out, progress=progress,
-                  max_recoveries=max_recoveries, backends=backends)
+    with session_lock(path):  # before anything connects: one session per store
+        if armed:
+            confirm_armed(cfg.rig, hw, confirm)
+        backends = build_backends(cfg, armed=armed, confirmed=armed, prompt=prompt, out=out or _say_default)
+        first = lambda b: _campaign.run_campaign(cfg, path, backends=b, armed=armed, progress=progress, out=out,  # noqa: E731
+                                                 **overrides)
+        return _drive(first, path, cfg, hw, armed=armed, prompt=prompt, out=out, progress=progress,
+                      max_recoveries=max_recoveries, backends=backends)
 
 
 def resume_campaign(store_path, *, armed: bool = False, confirm=None, prompt=None, out=None, progress: bool = True,
@@ -957,7 +959,7 @@ def resume_campaign(store_path, *, armed: bool = False, confirm=None, prompt=Non
     """:func:`stiffbayes.campaign.resume_campaign` on the hardware the store's rig names,
     with the same confirmation and fault recovery as :func:`run_campaign`."""
     from . import campaign as _campaign
-    from .store import CampaignStore, StoreError
+    from .store import CampaignStore, StoreError, session_lock
 
     p = Path(store_path)
     if not p.is_file():
@@ -967,10 +969,11 @@ def resume_campaign(store_path, *, armed: bool = False, confirm=None, prompt=Non
     hw = HardwareConfig.from_rig(cfg.rig)
     if not hw.is_real:
         return _campaign.resume_campaign(p, armed=armed, progress=progress, out=out, max_experiments=max_experiments)
-    if armed:
-        confirm_armed(cfg.rig, hw, confirm)
-    backends = build_backends(cfg, armed=armed, confirmed=armed, prompt=prompt, out=out or _say_default)
-    first = lambda b: _campaign.resume_campaign(p, backends=b, armed=armed, progress=progress, out=out,  # noqa: E731
-                                                max_experiments=max_experiments)
-    return _drive(first, p, cfg, hw, armed=armed, prompt=prompt, out=out, progress=progress,
-                  max_recoveries=max_recoveries, backends=backends)
+    with session_lock(p):  # before anything connects: one session per store
+        if armed:
+            confirm_armed(cfg.rig, hw, confirm)
+        backends = build_backends(cfg, armed=armed, confirmed=armed, prompt=prompt, out=out or _say_default)
+        first = lambda b: _campaign.resume_campaign(p, backends=b, armed=armed, progress=progress, out=out,  # noqa: E731
+                                                    max_experiments=max_experiments)
+        return _drive(first, p, cfg, hw, armed=armed, prompt=prompt, out=out, progress=progress,
+                      max_recoveries=max_recoveries, backends=backends)
