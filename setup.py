@@ -29,7 +29,7 @@ if _include is not None and os.environ.get("STIFFBAYES_BUILD_NATIVE", "1") != "0
         language="c++",
         # -isystem: the jaxlib headers' own warnings are not ours; -ffp-contract=off: no
         # FMA contraction, so results do not depend on the instruction set picked at run time
-        extra_compile_args=["-std=c++17", "-O3", "-ffp-contract=off", "-fno-math-errno", "-isystem", _include],
+        extra_compile_args=["-std=c++17", "-O3", "-g0", "-ffp-contract=off", "-fno-math-errno", "-isystem", _include],
         optional=True,
     ))
 
