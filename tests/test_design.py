@@ -17,6 +17,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from stiffbayes import criteria
 from stiffbayes import design as D
 from stiffbayes.errors import ConfigurationError, SafetyError
 from stiffbayes.loads import ForcePull, HangingMass, wrench_base
@@ -105,7 +106,7 @@ def test_spd_inverse_is_exact():
     for m in (1, 4):
         a = rng.standard_normal((7, m, m))
         s = a @ np.swapaxes(a, -1, -2) + 0.1 * np.eye(m)
-        inv, logdet = D._spd_inverse_logdet(jnp.asarray(s))
+        inv, logdet = criteria._spd_inverse_logdet(jnp.asarray(s))
         np.testing.assert_allclose(np.asarray(inv), np.linalg.inv(s), rtol=1e-9, atol=1e-12)
         np.testing.assert_allclose(np.asarray(logdet), np.linalg.slogdet(s)[1], rtol=1e-12, atol=1e-12)
 
