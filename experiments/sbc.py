@@ -20,7 +20,7 @@ For ``--method exact-linear`` the prior is the Gaussian compliance prior
 Usage::
 
     .venv/bin/python experiments/sbc.py [--method nuts|laplace|exact-linear] [--n 100]
-        [--draws 99] [--bins 10] [--seed 0] [--out experiments/results]
+        [--draws 99] [--bins 10] [--seed 0] [--no-importance] [--out experiments/results]
 
 writes ``sbc_<method>.json`` (per parameter: χ², p, counts; pass/fail) and
 ``sbc_<method>.png`` (rank histograms with the 99 % band of a uniform count).
@@ -109,12 +109,14 @@ def chi2_uniform(ranks: np.ndarray, n_draws: int, bins: int):
 
 
 def run_sbc(method="nuts", *, n=100, n_draws=99, bins=10, seed=0, prior_kind=None, nuts=None, progress=False,
-            sigma_known=None, fit_prior=None):
+            sigma_known=None, fit_prior=None, importance=None):
     """Run SBC; returns a JSON-ready dict (module docstring).
 
     ``sigma_known``: the tracker's σ [m] is known (default: inferred, except for
     exact-linear: 1e-5). ``fit_prior``: fit with another prior than the one the data
-    are drawn from (a negative control: the ranks must then fail).
+    are drawn from (a negative control: the ranks must then fail). ``importance``:
+    the Laplace fit's importance correction (None: its default, on when σ is
+    inferred; False: the plain Gaussian approximation, whose σ ranks fail).
     """
     from stiffbayes.inference import sample_design
 
@@ -129,11 +131,15 @@ def run_sbc(method="nuts", *, n=100, n_draws=99, bins=10, seed=0, prior_kind=Non
     ranks = np.zeros((n, len(names)), dtype=int)
     nuts = dict(num_chains=4, num_samples=500, num_warmup=500) if nuts is None else nuts
     sizes = nuts if method in ("nuts", "emcee") else dict(num_chains=1, num_samples=max(1000, 10 * n_draws))
-    divergences = 0
+    if method == "laplace" and importance is not None:
+        sizes = dict(sizes, importance=importance)
+    divergences, khats = 0, []
     t0 = time.perf_counter()
     for i in range(n):
         d = design.with_values(sims["obs"][i])
-        samples, stats, _ = sample_design(d, prior, method=method, seed=seed + 1000 + i, **sizes)
+        samples, stats, info = sample_design(d, prior, method=method, seed=seed + 1000 + i, **sizes)
+        if info.get("laplace_psis_khat") is not None:
+            khats.append(info["laplace_psis_khat"])
         draws = samples["log_k"].reshape(-1, design.n_joints)
         truth = sims["log_k"][i]
         if "sigma" in samples:
@@ -160,6 +166,9 @@ def run_sbc(method="nuts", *, n=100, n_draws=99, bins=10, seed=0, prior_kind=Non
         "design": "UR5, point tracker (0.1, 0, 0.05) m, 5 pulls + 5 hanging masses, 30 readings",
         "sampler": sizes,
         "divergences_total": divergences,
+        "laplace_importance": None if method != "laplace" else bool(khats),
+        "psis_khat": None if not khats else {"median": float(np.median(khats)), "max": float(np.max(khats)),
+                                              "above_0.7": int(np.sum(np.asarray(khats) > 0.7))},
         "wall_s": time.perf_counter() - t0,
         "parameters": params,
         "all_pass": all(v["pass"] for v in params.values()),
@@ -205,17 +214,23 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--prior", default=None, choices=[None, "default", "moderate", "compliance"])
     ap.add_argument("--sigma-known", type=float, default=None, help="the tracker's sigma [m] is known (default: inferred)")
+    ap.add_argument("--no-importance", action="store_true",
+                    help="laplace: the plain Gaussian approximation, without the importance correction (a control)")
     ap.add_argument("--out", default=str(RESULTS))
     a = ap.parse_args(argv)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     res = run_sbc(a.method, n=a.n, n_draws=a.draws, bins=a.bins, seed=a.seed, prior_kind=a.prior, progress=True,
-                  sigma_known=a.sigma_known)
-    stem = f"sbc_{a.method}" + (f"_{a.prior}" if a.prior else "") + ("_sigma_known" if a.sigma_known else "")
+                  sigma_known=a.sigma_known, importance=False if a.no_importance else None)
+    stem = (f"sbc_{a.method}" + (f"_{a.prior}" if a.prior else "") + ("_sigma_known" if a.sigma_known else "")
+            + ("_no_importance" if a.no_importance else ""))
     (out / f"{stem}.json").write_text(json.dumps(res, indent=1) + "\n")
     plot(res, out / f"{stem}.png")
     for nm, v in res["parameters"].items():
         print(f"{nm:14s} chi2 = {v['chi2']:6.2f}  p = {v['p_value']:.3f}  {'ok' if v['pass'] else 'FAIL'}")
+    if res["psis_khat"]:
+        print(f"Pareto k of the importance correction: median {res['psis_khat']['median']:.2f}, max {res['psis_khat']['max']:.2f}, "
+              f"{res['psis_khat']['above_0.7']} above 0.7")
     print(f"{res['method']}: {res['n_datasets']} data sets in {res['wall_s']:.1f} s, divergences {res['divergences_total']}, "
           f"all uniform (p > 0.01): {res['all_pass']}")
     print(f"wrote {out / (stem + '.json')} and {out / (stem + '.png')}")

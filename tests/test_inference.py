@@ -201,6 +201,31 @@ def test_inferred_sigma(robot):
         fit(ds, method="exact-linear")
     ok = fit(ds, method="exact-linear", sigma={"tracker": SIGMA}, num_chains=1, num_samples=100)
     assert ok.sigma_summary()["tracker"] == {"inferred": False, "value": SIGMA}
+    # the Laplace draws with an inferred σ are importance-corrected, and say how well
+    assert post.info["laplace_importance"] and 0 < post.info["laplace_psis_ess"] <= 4000
+    assert post.info["laplace_psis_khat"] < 0.7
+    known = fit(ds, method="laplace", sigma={"tracker": SIGMA}, num_chains=1, num_samples=1000)
+    assert not known.info["laplace_importance"] and "laplace_psis_khat" not in known.info
+    assert not any("Pareto" in m for m in post.diagnostics()["warnings"])
+    post.info["laplace_psis_khat"] = 0.93  # what a fit far from Gaussian reports
+    assert any("Pareto k = 0.93 > 0.7" in m and "nuts" in m for m in post.diagnostics()["warnings"])
+
+
+def test_psis_resampling_reproduces_the_target():
+    """Draws from N(0, 1) reweighted to the target N(0.5, 0.8²): log w = log p - log q."""
+    from stiffbayes.inference import _psis_resample
+
+    rng = np.random.default_rng(0)
+    x = rng.standard_normal(20000)
+    log_w = -0.5 * ((x - 0.5) / 0.8) ** 2 + 0.5 * x**2
+    out, khat, ess = _psis_resample({"x": x}, log_w, seed=1)
+    w = np.exp(log_w - log_w.max())
+    w /= w.sum()
+    assert ess == pytest.approx(1 / np.sum(w**2), rel=0.05) and khat < 0.5
+    y = np.asarray(out["x"])
+    assert y.shape == x.shape
+    assert abs(y.mean() - 0.5) < 4 * 0.8 / math.sqrt(ess)
+    assert abs(y.std() / 0.8 - 1) < 4 / math.sqrt(2 * ess)
 
 
 def test_bad_arguments(robot):

@@ -1,7 +1,8 @@
 """A small simulation-based calibration (Talts et al. 2018); the full one is experiments/sbc.py.
 
 Cheap fits only: the exact conjugate posterior (200 data sets) and the Laplace fit with
-known σ (60 data sets), on the fixed UR5 design of experiments/sbc.py. With fixed seeds
+known σ and with inferred σ (importance-corrected, 100 data sets), on the fixed UR5
+design of experiments/sbc.py. With fixed seeds
 the χ² p-values are deterministic; each parameter must pass p > 0.001. A negative
 control shows the test has power: fitting with a too-narrow prior fails it.
 """
@@ -33,6 +34,17 @@ def test_laplace_with_known_sigma_is_calibrated():
     res = sbc.run_sbc("laplace", n=60, n_draws=49, bins=5, seed=1, sigma_known=1e-5)
     p = _pvalues(res)
     assert len(p) == 6 and min(p.values()) > 1e-3, p
+
+
+def test_laplace_with_inferred_sigma_is_calibrated_by_the_importance_correction():
+    res = sbc.run_sbc("laplace", n=100, n_draws=49, bins=5, seed=3)
+    p = _pvalues(res)
+    assert len(p) == 7 and min(p.values()) > 1e-3, p
+    assert res["laplace_importance"] and res["psis_khat"]["above_0.7"] == 0, res["psis_khat"]
+    # without it the joint mode underestimates σ (degrees of freedom spent on log k): ranks pile up high
+    plain = sbc.run_sbc("laplace", n=100, n_draws=49, bins=5, seed=3, importance=False)
+    assert _pvalues(plain)["sigma[tracker]"] < 1e-3
+    assert plain["parameters"]["sigma[tracker]"]["counts"][-1] > 2 * 100 / 5
 
 
 def test_sbc_detects_a_wrong_posterior():

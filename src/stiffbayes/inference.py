@@ -20,8 +20,10 @@ builds the :class:`~stiffbayes.model.Design` once, and returns a
 ``"laplace"``
     MAP in the unconstrained space by BFGS (optimistix) and the Hessian of the
     potential there (``jax.hessian``); draws from N(u*, H⁻¹) mapped to the
-    constrained space. One jitted function per (options, padded shapes): used after
-    every reading of a campaign through :func:`laplace_update`.
+    constrained space. When a σ is inferred the draws are corrected by
+    Pareto-smoothed importance resampling (k̂ and ESS in ``info``; a warning above
+    k̂ = 0.7). One jitted function per (options, padded shapes): used after every
+    reading of a campaign through :func:`laplace_update`.
 ``"exact-linear"``
     The conjugate Gaussian posterior of the compliances x = 1/k for the linear model
     with known σ (seed 000 eq. 97-103, with a prior): prior x_I ~ N(m, diag v) with
@@ -575,6 +577,8 @@ class LaplaceState(eqx.Module):
     sensors: dict = eqx.field(static=True, default=None)
     robot_ref: str | None = eqx.field(static=True, default=None)
     raw: tuple = eqx.field(static=True, default=None)
+    psis_khat: float | None = eqx.field(static=True, default=None)
+    psis_ess: float | None = eqx.field(static=True, default=None)
 
     def log_k_draws(self) -> np.ndarray:
         """Draws of log k, (S, n)."""
@@ -586,7 +590,12 @@ class LaplaceState(eqx.Module):
 
     def info(self) -> dict:
         """Optimiser details for :attr:`Posterior.info`."""
-        return {"laplace_converged": bool(self.converged), "laplace_steps": int(self.num_steps), "map_log_k": [float(v) for v in np.asarray(self.draws_map()["log_k"])]}
+        out = {"laplace_converged": bool(self.converged), "laplace_steps": int(self.num_steps),
+               "map_log_k": [float(v) for v in np.asarray(self.draws_map()["log_k"])],
+               "laplace_importance": self.psis_khat is not None}
+        if self.psis_khat is not None:
+            out.update(laplace_psis_khat=self.psis_khat, laplace_psis_ess=self.psis_ess)
+        return out
 
     def draws_map(self) -> dict:
         """The MAP in the constrained space."""
@@ -608,7 +617,7 @@ def _laplace_core(tools_key, num_draws, max_steps):
     potential, constrain = tools["potential"], tools["constrain"]
 
     @jax.jit
-    def core(design, prior, u0, rng):
+    def core(design, prior, u0, rng, spread):
         fn = lambda u, _: potential(design, prior, u)
         sol = optx.minimise(fn, optx.BFGS(rtol=1e-10, atol=1e-10), u0, max_steps=max_steps, throw=False)
         u = sol.value
@@ -619,10 +628,14 @@ def _laplace_core(tools_key, num_draws, max_steps):
         evals = jnp.where(evals > floor, evals, floor)
         cov = (evecs / evals) @ evecs.T
         z = jax.random.normal(rng, (num_draws, u.shape[0]))
-        draws_u = u + (z / jnp.sqrt(evals)) @ evecs.T
+        draws_u = u + spread * (z / jnp.sqrt(evals)) @ evecs.T
         draws = jax.vmap(lambda v: constrain(design, prior, v))(draws_u)
         ok = sol.result == optx.RESULTS.successful
-        return u, cov, draws, ok, sol.stats["num_steps"], potential(design, prior, u)
+        pe = potential(design, prior, u)
+        # log p(u|y) - log q(u) up to a constant, q = N(u*, H^-1): the importance weights
+        # (q = N(u*, spread^2 H^-1): log q = -|z|^2 / 2 + const)
+        log_w = -(jax.vmap(lambda v: potential(design, prior, v))(draws_u) - pe) + 0.5 * jnp.sum(z * z, axis=1)
+        return u, cov, draws, ok, sol.stats["num_steps"], pe, log_w
 
     return core
 
@@ -640,17 +653,62 @@ def _tools_key(design, prior, cfg):
 
 
 def laplace_fit(design: Design, prior: Prior, *, num_draws: int = 4000, seed: int = 0, u0=None, max_steps: int = 256,
-                likelihood="normal", forward="linear", load_scale_sd=None, _cfg=None, sensors=None, robot_ref=None, raw=None) -> LaplaceState:
-    """Laplace approximation of the posterior (module docstring), as a reusable state."""
+                likelihood="normal", forward="linear", load_scale_sd=None, importance: bool | None = None, _cfg=None, sensors=None,
+                robot_ref=None, raw=None) -> LaplaceState:
+    """Laplace approximation of the posterior (module docstring), as a reusable state.
+
+    ``importance``: correct the Gaussian draws by Pareto-smoothed importance resampling
+    (:func:`_psis_resample`); None (default) does it when some σ is inferred, where the
+    joint mode underestimates σ (it ignores the degrees of freedom spent on log k: the
+    SBC of σ fails without it), and not when every σ is known (the campaign's case,
+    calibrated as it is and resampling would only add Monte-Carlo noise).
+    """
     cfg = _cfg if _cfg is not None else _Config(likelihood, forward, load_scale_sd, 4.0)
     tools = _model_info(design, prior, cfg)
     if u0 is None:
         u0 = tools["ravel"](_add_load_scale(_initial_point(design, prior), design, cfg))
     core = _laplace_core(_tools_key(design, prior, cfg), int(num_draws), int(max_steps))
-    u, cov, draws, ok, steps, pe = core(design, prior, jnp.asarray(u0), jax.random.PRNGKey(seed))
+    use_is = bool(design.infer_names) if importance is None else bool(importance)
+    spread = PSIS_SPREAD if use_is else 1.0
+    u, cov, draws, ok, steps, pe, log_w = core(design, prior, jnp.asarray(u0), jax.random.PRNGKey(seed), jnp.asarray(spread))
+    khat = ess = None
+    if use_is:
+        draws, khat, ess = _psis_resample(draws, np.asarray(log_w), seed)
     return LaplaceState(design=design, prior=prior, u_map=u, cov=cov, draws=draws, converged=ok, num_steps=steps, potential=pe,
                         cfg=cfg, seed=int(seed), num_draws=int(num_draws), sensors=None if sensors is None else _FrozenDict(sensors),
-                        robot_ref=robot_ref, raw=raw)
+                        robot_ref=robot_ref, raw=raw, psis_khat=khat, psis_ess=ess)
+
+
+#: Pareto k above which importance sampling from the Laplace approximation is unreliable (Vehtari et al. 2024)
+PSIS_KHAT_MAX = 0.7
+#: the importance proposal is N(u*, PSIS_SPREAD² H⁻¹): wider than the Laplace Gaussian, so
+#: that its tails cover the posterior's. On the SBC design (experiments/sbc.py, σ inferred,
+#: 100 data sets) spread 1.0 gave Pareto k > 0.7 in 29 fits, 1.2 in 26, 1.4-2.0 in none.
+PSIS_SPREAD = 1.5
+
+
+def _psis_resample(draws: dict, log_w: np.ndarray, seed: int):
+    r"""Pareto-smoothed importance resampling of Laplace draws (Vehtari et al. 2024).
+
+    With draws u_s ~ q = N(u*, c² H⁻¹) (c = :data:`PSIS_SPREAD`) and
+    w_s ∝ p(u_s | y) / q(u_s), the largest weights
+    are replaced by the order statistics of a fitted generalised Pareto tail
+    (``arviz.psislw``), and S draws are taken again by systematic resampling with
+    probabilities w̃_s. Returns (draws, k̂, ESS = 1 / Σ w̃²). k̂ < 0.7: the corrected
+    draws are reliable; above, the approximation is too far from the posterior.
+    """
+    lw = np.where(np.isfinite(log_w), log_w, -np.inf)
+    lw = lw - np.max(lw)
+    smoothed, khat = az.psislw(lw.copy())
+    w = np.exp(smoothed - np.max(smoothed))
+    w /= w.sum()
+    n = w.shape[0]
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x9515]))
+    edges = np.cumsum(w)
+    edges[-1] = 1.0
+    idx = np.searchsorted(edges, (rng.random() + np.arange(n)) / n, side="right")
+    idx = np.minimum(idx, n - 1)
+    return {k: jnp.asarray(v)[idx] for k, v in draws.items()}, float(khat), float(1.0 / np.sum(w * w))
 
 
 class _FrozenDict(dict):
@@ -785,7 +843,7 @@ def _emcee(design, prior, cfg, num_chains, num_samples, num_warmup, seed, progre
     nwalkers = int(nwalkers or max(32, 4 * d))
     if nwalkers < 2 * d or nwalkers % 2:
         raise ConfigurationError(f"option 'nwalkers': must be even and >= {2 * d} (twice the dimension), got {nwalkers}")
-    lap = laplace_fit(design, prior, num_draws=nwalkers, seed=seed + 1, _cfg=cfg)
+    lap = laplace_fit(design, prior, num_draws=nwalkers, seed=seed + 1, importance=False, _cfg=cfg)
     p0 = np.asarray(lap.u_map)[None] + (np.asarray(jax.random.normal(jax.random.PRNGKey(seed + 2), (nwalkers, d))) @ np.linalg.cholesky(np.asarray(lap.cov) + 1e-300 * np.eye(d)).T)
     logp = tools["logp_batch"]
 

@@ -259,6 +259,10 @@ class Posterior:
             msgs.append(f"{100 * self.info['truncated_fraction']:.1f}% of the Gaussian compliance draws were <= 0 and were rejected")
         if self.info.get("laplace_converged") is False:
             msgs.append("the Laplace optimiser did not converge: the approximation is centred on a non-optimum")
+        khat = self.info.get("laplace_psis_khat")
+        if khat is not None and khat > 0.7:
+            msgs.append(f"Pareto k = {khat:.2f} > 0.7: the Laplace approximation is too far from the posterior "
+                        "for importance correction; use method='nuts'")
         for j in np.flatnonzero(~self.identified):
             msgs.append(f"joint {j + 1} not identified by the data: its interval is the prior's")
         conv = not any("not identified" not in m for m in msgs)
