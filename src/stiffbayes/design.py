@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from .criteria import (
+from .criteria import (  # noqa: F401  (re-exported through __all__)
     CRITERIA,
     EIG_INNER,
     EIG_OUTER,
@@ -66,22 +66,14 @@ from .criteria import (
 from .errors import ConfigurationError, SafetyError
 from .safety import describe_reasons, pose_ok
 
+from . import criteria as _criteria
+
 __all__ = [
-    "CRITERIA",
+    # the criteria (stiffbayes.criteria), re-exported
+    *(n for n in _criteria.__all__ if n not in ("EIG_OUTER", "EIG_INNER")),
     "Proposal",
     "OfflineDesign",
     "candidate_poses",
-    "design_matrices",
-    "posterior_covariance",
-    "criterion_a",
-    "criterion_d",
-    "criterion_worst",
-    "criterion_eig",
-    "criterion_task",
-    "get_criterion",
-    "variance_reduction",
-    "nested_mc_eig",
-    "linear_gaussian_eig",
     "refine",
     "refine_candidates",
     "next_experiment",
