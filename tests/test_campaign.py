@@ -149,6 +149,36 @@ def test_second_session_on_a_store_is_refused(done, capsys):
         assert (st.campaign()["status"], st.campaign()["updated"], len(st.readings())) == before
 
 
+def test_wire_potentiometer_range_bounds_every_measured_pose(tmp_path):
+    """A rig whose wire declares its measuring range: the campaign never measures (or
+    passes through, check_motion's job, tests/test_safety.py) a pose outside it."""
+    import stiffbayes as sb
+
+    anchor, offset, (lo, hi) = WIRE["anchor"], WIRE["offset"], WIRE["range"]  # home (UR_HOME) is at 1.06 m
+    rig_doc = {**RIG, "sensors": {**RIG["sensors"], "wire": WIRE}}
+    rig = rig_from_dict(rig_doc, where="wire rig")
+    assert rig.envelope.wire_names == ("wire",)
+    cfg = dataclasses.replace(_config(max_experiments=3), rig=rig)
+    res = C.run_campaign(cfg, tmp_path / "w.db", progress=False)
+    with CampaignStore(tmp_path / "w.db", create=False) as st:
+        exps = st.experiments()
+        measured = np.stack(exps[exps.status == "measured"].q.to_list())
+        assert C.config_from_store(st).rig.envelope.wires == rig.envelope.wires  # the range is kept with the rig
+    assert res.n_experiments == 3 and measured.shape == (3, 6)
+    t = np.asarray(sb.fk(rig.robot, measured))
+    d = np.linalg.norm(t[:, :3, :3] @ np.asarray(offset) + t[:, :3, 3] - np.asarray(anchor), axis=1)
+    assert np.all((d >= lo) & (d <= hi)), d
+    # the pool the campaign draws from obeys it too, and it does bite: many random poses fail it
+    pool = C.candidate_pool(rig.robot, rig.envelope, C.home_pose(rig.robot, rig.envelope), 64, seed=1)
+    tp = np.asarray(sb.fk(rig.robot, pool))
+    dp = np.linalg.norm(tp[:, :3, :3] @ np.asarray(offset) + tp[:, :3, 3] - np.asarray(anchor), axis=1)
+    assert np.all((dp >= lo) & (dp <= hi))
+    free = C.candidate_pool(rig.robot, rig.envelope.replace(wires=(), wire_names=()), C.home_pose(rig.robot, rig.envelope), 64, seed=1)
+    tf = np.asarray(sb.fk(rig.robot, free))
+    df = np.linalg.norm(tf[:, :3, :3] @ np.asarray(offset) + tf[:, :3, 3] - np.asarray(anchor), axis=1)
+    assert np.mean((df < lo) | (df > hi)) > 0.2
+
+
 def test_interrupted_experiment_is_redone_never_half_used(tmp_path):
     """The state a kill between two reading transactions leaves: redone, its reading unused."""
     path = tmp_path / "k.db"
@@ -196,12 +226,18 @@ def test_resume_of_a_finished_campaign_only_refits(tmp_path, capsys):
         C.run_campaign(_config(), path, progress=False)
 
 
-def test_reachable_from_is_sound_against_check_motion():
-    """Every path the batched filter accepts passes the safety layer's own path check."""
+WIRE = {"type": "wire_potentiometer", "anchor": [0.5, 0.3, 0.0], "offset": [0.2, 0.0, 0.1], "sigma": 1e-5, "range": [0.6, 1.15]}
+
+
+@pytest.mark.parametrize("wire", [False, True])
+def test_reachable_from_is_sound_against_check_motion(wire):
+    """Every path the batched filter accepts passes the safety layer's own path check
+    (also with a ranged wire potentiometer on the rig)."""
     from stiffbayes.safety import check_motion, pose_ok
 
-    rig = rig_from_dict(RIG, where="test rig")
+    rig = rig_from_dict({**RIG, "sensors": {**RIG["sensors"], "wire": WIRE}} if wire else RIG, where="test rig")
     robot, env = rig.robot, rig.envelope
+    assert len(env.wires) == int(wire)
     home = C.home_pose(robot, env)
     rng = np.random.default_rng(0)
     q = rng.uniform(home - math.pi, home + math.pi, (512, 6))

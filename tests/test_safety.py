@@ -405,3 +405,59 @@ def test_fuzz_10k_targets_never_reach_the_backend_unsafe(robot, env):
     assert np.all(ind_sigma(robot, np.array(singular), env.L) < env.sigma_min)
     c = ind_path_clearance(robot, env, np.array(path_from), np.array(path_to), np.array(path_s)[:, None])
     assert np.all(c < np.array(path_margin) + 1e-5), np.max(c - np.array(path_margin))
+
+
+# ----------------------------------------------------------------- wire potentiometer range
+def _wire_env(env, anchor, offset, lo, hi):
+    from stiffbayes.sensors import PointTracker, WirePotentiometer
+
+    wire = WirePotentiometer(anchor, offset, 1e-5, range_m=(lo, hi))
+    return env.with_wire_ranges({"wire": wire, "other": PointTracker((0.0, 0.0, 0.0), 1e-5)})
+
+
+def _wire_distance(robot, q, anchor, offset):
+    t = np.asarray(_FK(robot, np.atleast_2d(q)))
+    return np.linalg.norm(t[:, :3, :3] @ np.asarray(offset) + t[:, :3, 3] - np.asarray(anchor), axis=1)
+
+
+def test_wire_range_in_pose_ok_and_check_motion(robot, env):
+    from stiffbayes.sensors import PointTracker, WirePotentiometer
+
+    offset = np.array([0.0, 0.05, 0.1])
+    # joint 1 sweeps the attachment point on a circle about the base axis; with the anchor
+    # on the far side of that axis, in the plane of the point at q1 = 0, the distance is
+    # largest at q1 = 0, between two poses (q1 = ±1.2) that are equally far from it
+    q0 = HOME.copy()
+    q0[0] = 0.0
+    t0 = np.asarray(_FK(robot, q0[None]))[0]
+    p0 = t0[:3, :3] @ offset + t0[:3, 3]
+    anchor = np.array([-0.5 * p0[0], -0.5 * p0[1], 0.0])
+    qa, qb = q0.copy(), q0.copy()
+    qa[0], qb[0] = -1.2, 1.2
+    s = np.linspace(0.0, 1.0, 2001)
+    d_path = _wire_distance(robot, qa[None] + s[:, None] * (qb - qa)[None], anchor, offset)
+    d_ends = max(d_path[0], d_path[-1])
+    assert d_path.max() > d_ends + 0.02 and d_path.min() > 0.05
+    # a range holding both end poses but not the path between them
+    hi = 0.5 * (d_ends + d_path.max())
+    wenv = _wire_env(env, anchor, offset, 0.05, hi)
+    assert wenv.wire_names == ("wire",) and len(wenv.wires) == 1  # the tracker declares no range
+    ok, code = safety.pose_ok(robot, wenv, np.stack([qa, qb]))
+    assert np.asarray(ok).all()
+    with pytest.raises(SafetyError, match=r"safety \(wire_range\): wire potentiometer 'wire': anchor-to-attachment distance") as exc:
+        safety.check_motion(robot, wenv, qa, qb, 0.3, 0.5, 0.0)
+    assert exc.value.check == "wire_range"
+    # the refused sample is really out of range (beyond hi minus the path margin)
+    d_bad = float(re.search(r"distance ([0-9.]+) m", str(exc.value)).group(1))
+    assert d_bad > hi - 0.01
+    # a range wide enough for the whole path (and its margin) lets it through
+    safety.check_motion(robot, _wire_env(env, anchor, offset, 0.05, d_path.max() + 0.02), qa, qb, 0.3, 0.5, 0.0)
+    # a pose whose wire is out of range is refused by pose_ok with the wire bit, and as a target
+    tight = _wire_env(env, anchor, offset, 0.05, d_ends - 0.05)
+    ok, code = safety.pose_ok(robot, tight, np.stack([qa, HOME]))
+    assert not bool(np.asarray(ok)[0]) and int(np.asarray(code)[0]) & safety.REASON_WIRE
+    assert "wire_range" in safety.describe_reasons(int(np.asarray(code)[0]))
+    # without declared ranges nothing changes
+    assert env.with_wire_ranges({"t": PointTracker((0, 0, 0), 1e-5)}).wires == ()
+    with pytest.raises(ConfigurationError, match="range_m"):
+        WirePotentiometer(anchor, offset, 1e-5, range_m=(0.5, 0.2))

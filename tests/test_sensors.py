@@ -179,6 +179,11 @@ def test_dict_round_trip():
     assert sensor_to_dict(DialGauge([0, 0, 2.0]))["axis"] == [0.0, 0.0, 1.0]
     assert sensor_from_dict({"type": "joint_encoders"}, n_joints=7).n == 7
     assert sensor_from_dict({"type": "point_tracker", "sigma": "infer"}).sigma is None
+    # a wire potentiometer's measuring range travels with it (and only when declared)
+    wire = sensor_from_dict({"type": "wire_potentiometer", "anchor": [0.5, 0.3, 0.0], "range": [0.1, 1.4], "sigma": 1e-5})
+    assert wire.range_m == (0.1, 1.4) and sensor_to_dict(wire)["range"] == [0.1, 1.4]
+    assert sensor_from_dict(sensor_to_dict(wire)).range_m == (0.1, 1.4)
+    assert "range" not in sensor_to_dict(WirePotentiometer([0.5, 0.3, 0.0]))
 
 
 @pytest.mark.parametrize(
@@ -191,6 +196,9 @@ def test_dict_round_trip():
         ({"type": "point_tracker", "sigma": "guess"}, "sigma"),
         ({"type": "point_tracker", "colour": 1}, "colour"),
         ({"type": "wire_potentiometer", "offset": [0, 0, 0]}, "anchor"),
+        ({"type": "wire_potentiometer", "anchor": [1, 0, 0], "range": [1.0, 0.5]}, "'range'"),
+        ({"type": "wire_potentiometer", "anchor": [1, 0, 0], "range": [0.5]}, "'range'"),
+        ({"type": "wire_potentiometer", "anchor": [1, 0, 0], "range": "1 m"}, "'range'"),
         ({"type": "dial_gauge", "axis": [0, 0, 0]}, "axis"),
         ({"type": "dial_gauge", "axis": ["x", 0, 0]}, "axis"),
         ({"type": "joint_encoders"}, "'n'"),

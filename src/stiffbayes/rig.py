@@ -12,6 +12,8 @@ A :class:`Rig` is an immutable description, read from a TOML file by
     type = "point_tracker"
     offset = [0.10, 0.0, 0.05]             # m, tool frame
     sigma = 2e-5                           # SI; the design needs a number here
+    # a wire_potentiometer may declare range = [lo, hi] (m, anchor-to-hook distance):
+    # the envelope then keeps every pose and moveJ path inside it (safety.Envelope.wires)
 
     [loads.mass_x30]                       # the load cases the rig can apply, in this order
     type = "hanging_mass"                  # (stiffbayes.loads.load_from_dict)
@@ -236,6 +238,7 @@ def rig_from_dict(doc: dict, *, where: str = "rig", base_dir=None) -> Rig:
 
     safety = _table(doc, "safety", where, required=False)
     envelope = Envelope.from_config(safety, robot=robot, where=f"{where} [safety]") if safety else default_envelope(robot)
+    envelope = envelope.with_wire_ranges(sensors)  # a wire potentiometer's measuring range bounds every pose and motion
 
     task = None
     if "task" in doc:

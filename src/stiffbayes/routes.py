@@ -63,8 +63,9 @@ _POSE_BATCH = 1024
 
 
 @jax.jit
-def _path_ok_kernel(robot, z_min, box_lo, box_hi, reach, q_from, q_to):
+def _path_ok_kernel(robot, z_min, box_lo, box_hi, reach, wires, q_from, q_to):
     from .kinematics import joint_frames
+    from .safety import _wire_distances
 
     s = jnp.linspace(0.0, 1.0, _PATH_SAMPLES)
 
@@ -72,12 +73,17 @@ def _path_ok_kernel(robot, z_min, box_lo, box_hi, reach, q_from, q_to):
         dq = qt - q_from
         qs = q_from[None, :] + s[:, None] * dq[None, :]
         frames = joint_frames(robot, qs)
-        tcp = (frames[:, -1] @ robot.tool)[:, :3, 3]
+        tcp_pose = frames[:, -1] @ robot.tool
+        tcp = tcp_pose[:, :3, 3]
         pts = jnp.concatenate([frames[:, :, :3, 3], tcp[:, None, :]], axis=1)
         tight = 0.5 * jnp.sum(jnp.abs(dq) / (_PATH_SAMPLES - 1) * reach)  # excursion bound D/2
         above = jnp.all(pts[..., 2] >= z_min + tight)
         inside = jnp.all((tcp >= box_lo + tight) & (tcp <= box_hi - tight))
-        return above & inside
+        # wire potentiometers: the attachment point is |o| beyond the TCP (safety.check_motion)
+        tight_w = tight + 0.5 * jnp.sum(jnp.abs(dq)) / (_PATH_SAMPLES - 1) * jnp.linalg.norm(wires[:, 3:6], axis=1)
+        dist = _wire_distances(wires, tcp_pose)
+        in_range = jnp.all((dist >= wires[:, 6] + tight_w) & (dist <= wires[:, 7] - tight_w))
+        return above & inside & in_range
 
     return jax.lax.map(one, q_to, batch_size=32)
 
@@ -85,8 +91,9 @@ def _path_ok_kernel(robot, z_min, box_lo, box_hi, reach, q_from, q_to):
 def reachable_from(robot, envelope, q_from, q_to) -> np.ndarray:
     r"""Whether the straight moveJ path q(s) = q_from + s (q_to − q_from) stays safe, (C,) bool.
 
-    Every joint-frame origin and the TCP stay at z ≥ table_z + clearance and the TCP
-    inside the workspace box at 192 path samples, with the limits tightened by the
+    Every joint-frame origin and the TCP stay at z ≥ table_z + clearance, the TCP
+    inside the workspace box and every ranged wire potentiometer inside its range at
+    192 path samples, with the limits tightened by the
     excursion bound D/2 = ½ Σ_j |Δq_j| R_j / 191 (the farthest a point gets from the
     nearest sample; the argument of :mod:`stiffbayes.safety`), so an accepted path
     is safe everywhere. Batched (``lax.map``); the authoritative check of each
@@ -94,8 +101,11 @@ def reachable_from(robot, envelope, q_from, q_to) -> np.ndarray:
     """
     q_to = np.atleast_2d(np.asarray(q_to, dtype=np.float64))
     env = envelope
+    from .safety import _wire_rows
+
     out = _path_ok_kernel(robot, float(env.table_z + env.clearance), jnp.asarray(env.box_lo), jnp.asarray(env.box_hi),
-                          jnp.asarray(_reach_bounds(robot)), jnp.asarray(q_from, dtype=jnp.float64), jnp.asarray(q_to))
+                          jnp.asarray(_reach_bounds(robot)), _wire_rows(env.wires), jnp.asarray(q_from, dtype=jnp.float64),
+                          jnp.asarray(q_to))
     return np.asarray(out)
 
 

@@ -19,6 +19,9 @@ and the joint/value (``err.check`` holds the check's name):
                    Consecutive points are joined by straight links, so the links are
                    above the table when the points are (convexity of a half-space).
 ``workspace_box``  the TCP stays inside ``[box_lo, box_hi]`` anywhere along the path.
+``wire_range``     every wire potentiometer of the rig with a measuring range
+                   (``range_m`` = [lo, hi] of the anchor-to-attachment distance
+                   |s − a|) stays inside it anywhere along the path (``wires``).
 ``singularity``    :math:`\sigma_{min}(J_N(q_{to})) \ge` ``sigma_min`` with the
                    normalised Jacobian :math:`J_N = [J_v / L;\ J_\omega]` (seed 000,
                    normalising length L, eq. 118-119 and the text after eq. 119; the
@@ -97,6 +100,7 @@ __all__ = [
     "REASON_BOX",
     "REASON_SINGULAR",
     "REASON_NONFINITE",
+    "REASON_WIRE",
 ]
 
 #: reason bits of :func:`pose_ok` (0 = pose accepted)
@@ -105,12 +109,14 @@ REASON_TABLE = 2
 REASON_BOX = 4
 REASON_SINGULAR = 8
 REASON_NONFINITE = 16
+REASON_WIRE = 32
 _REASON_NAMES = {
     REASON_JOINT_LIMITS: "joint_limits",
     REASON_TABLE: "table",
     REASON_BOX: "workspace_box",
     REASON_SINGULAR: "singularity",
     REASON_NONFINITE: "nonfinite",
+    REASON_WIRE: "wire_range",
 }
 
 
@@ -135,6 +141,11 @@ class Envelope(eqx.Module):
     speed_cap : joint speed cap [rad/s]
     acc_cap : joint acceleration cap [rad/s^2]
     path_step : largest joint change between path samples [rad]
+    wires : ((a_x, a_y, a_z, o_x, o_y, o_z, lo, hi), ...) — wire potentiometers with a
+        measuring range: anchor a (base frame), attachment offset o (tool frame), the
+        allowed distances lo <= |s − a| <= hi [m]; :meth:`with_wire_ranges` fills it
+        from a rig's sensors (not a ``[safety]`` key)
+    wire_names : their sensor names (for messages)
 
     The defaults are a UR5 on a table (module docstring).
     """
@@ -149,6 +160,8 @@ class Envelope(eqx.Module):
     speed_cap: float = 0.5
     acc_cap: float = 1.0
     path_step: float = 0.005
+    wires: tuple = ()
+    wire_names: tuple = eqx.field(static=True, default=())
 
     def __check_init__(self):
         where = "safety envelope"
@@ -170,10 +183,23 @@ class Envelope(eqx.Module):
                 raise ConfigurationError(f"{where}: {name!r} must be 3 finite numbers [m], got {v!r}")
         if not all(lo < hi for lo, hi in zip(self.box_lo, self.box_hi)):
             raise ConfigurationError(f"{where}: 'box_lo' must be below 'box_hi' on every axis")
+        if isinstance(self.wires, tuple):  # (a traced envelope inside jit holds arrays: checked when built)
+            if len(self.wire_names) != len(self.wires):
+                raise ConfigurationError(f"{where}: 'wire_names' must name each of the {len(self.wires)} wires")
+            for nm, w in zip(self.wire_names, self.wires):
+                if isinstance(w, tuple) and all(isinstance(x, float) for x in w):
+                    if len(w) != 8 or not all(math.isfinite(x) for x in w) or not 0.0 <= w[6] < w[7]:
+                        raise ConfigurationError(f"{where}: wire {nm!r} must be 8 finite numbers with 0 <= lo < hi")
 
     def __init__(self, **kw):
         # explicit __init__ so that lists/arrays/ints given for the fields become floats
         defaults = {f: getattr(type(self), f) for f in _FIELDS}
+        wires = kw.pop("wires", ())
+        self.wire_names = tuple(str(x) for x in kw.pop("wire_names", tuple(f"wire {i + 1}" for i in range(len(wires)))))
+        try:
+            self.wires = tuple(tuple(float(x) for x in np.asarray(w, dtype=np.float64).reshape(-1)) for w in wires)
+        except (TypeError, ValueError):
+            raise ConfigurationError("safety envelope: 'wires' must be rows of 8 numbers") from None
         for key in kw:
             if key not in defaults:
                 raise ConfigurationError(f"safety envelope: unknown field {key!r} (known: {', '.join(_FIELDS)})")
@@ -195,9 +221,22 @@ class Envelope(eqx.Module):
 
     def replace(self, **changes) -> "Envelope":
         """A copy with some fields replaced."""
-        kw = {f: getattr(self, f) for f in _FIELDS}
+        kw = {f: getattr(self, f) for f in _FIELDS + ("wires", "wire_names")}
         kw.update(changes)
         return Envelope(**kw)
+
+    def with_wire_ranges(self, sensors: dict) -> "Envelope":
+        """This envelope with the measuring range of every wire potentiometer in
+        ``sensors`` (name -> sensor) that declares one (``range_m``) as a constraint."""
+        from .sensors import WirePotentiometer
+
+        rows, names = [], []
+        for nm, sensor in sensors.items():
+            if isinstance(sensor, WirePotentiometer) and sensor.range_m is not None:
+                rows.append(tuple(np.asarray(sensor.anchor_base, dtype=np.float64)) + tuple(np.asarray(sensor.offset_tool, dtype=np.float64))
+                            + tuple(sensor.range_m))
+                names.append(str(nm))
+        return self.replace(wires=tuple(rows), wire_names=tuple(names))
 
     @classmethod
     def from_config(cls, config: dict, *, robot: Robot | None = None, where: str = "[safety]") -> "Envelope":
@@ -288,11 +327,27 @@ def sigma_min_normalised(robot: Robot, q, L):
     return jnp.linalg.svd(jn, compute_uv=False)[..., -1]
 
 
-def _points(robot: Robot, q):
-    """Checked points (..., n+1, 3): joint-frame origins then the TCP, base frame."""
+def _points_and_tcp(robot: Robot, q):
+    """Checked points (..., n+1, 3) (joint-frame origins then the TCP) and the TCP pose (..., 4, 4)."""
     frames = joint_frames(robot, q)
     tcp = frames[..., -1, :, :] @ robot.tool
-    return jnp.concatenate([frames[..., :, :3, 3], tcp[..., None, :3, 3]], axis=-2)
+    return jnp.concatenate([frames[..., :, :3, 3], tcp[..., None, :3, 3]], axis=-2), tcp
+
+
+def _points(robot: Robot, q):
+    """Checked points (..., n+1, 3): joint-frame origins then the TCP, base frame."""
+    return _points_and_tcp(robot, q)[0]
+
+
+def _wire_rows(wires):
+    """(W, 8) array of an envelope's wire rows (W may be 0)."""
+    return jnp.reshape(jnp.asarray(wires, dtype=jnp.float64), (-1, 8)) if len(wires) else jnp.zeros((0, 8))
+
+
+def _wire_distances(rows, tcp):
+    """(..., W) anchor-to-attachment distances |R o + p − a| for wire rows (W, 8) and TCP poses (..., 4, 4)."""
+    s = jnp.einsum("...ij,wj->...wi", tcp[..., :3, :3], rows[:, 3:6]) + tcp[..., None, :3, 3]
+    return jnp.linalg.norm(s - rows[:, :3], axis=-1)
 
 
 def _pose_codes(robot: Robot, env: Envelope, q):
@@ -302,7 +357,10 @@ def _pose_codes(robot: Robot, env: Envelope, q):
     lo = robot.lower + env.joint_margin
     hi = robot.upper - env.joint_margin
     limits = jnp.any((qs < lo) | (qs > hi), axis=-1)
-    pts = _points(robot, qs)
+    pts, tcp_pose = _points_and_tcp(robot, qs)
+    rows = _wire_rows(env.wires)
+    dist = _wire_distances(rows, tcp_pose)
+    wire = jnp.any((dist < rows[:, 6]) | (dist > rows[:, 7]), axis=-1)
     table = jnp.any(pts[..., 1:, 2] < env.table_z + env.clearance, axis=-1)  # frame 1 is fixed
     tcp = pts[..., -1, :]
     box = jnp.any((tcp < jnp.asarray(env.box_lo)) | (tcp > jnp.asarray(env.box_hi)), axis=-1)
@@ -312,6 +370,7 @@ def _pose_codes(robot: Robot, env: Envelope, q):
         + REASON_TABLE * table
         + REASON_BOX * box
         + REASON_SINGULAR * sing
+        + REASON_WIRE * wire
     ).astype(jnp.int32)
     codes = jnp.where(finite, codes, REASON_NONFINITE)
     return codes == 0, codes
@@ -335,7 +394,8 @@ def pose_ok(robot: Robot, envelope: Envelope, q):
     reason_codes : (...,) int32, bitwise OR of ``REASON_JOINT_LIMITS`` (outside limits
         minus ``joint_margin``), ``REASON_TABLE`` (a joint-frame origin or the TCP below
         ``table_z + clearance``), ``REASON_BOX`` (TCP outside the box),
-        ``REASON_SINGULAR`` (σ_min(J_N) < ``sigma_min``); ``REASON_NONFINITE`` alone for
+        ``REASON_SINGULAR`` (σ_min(J_N) < ``sigma_min``), ``REASON_WIRE`` (a wire
+        potentiometer outside its measuring range); ``REASON_NONFINITE`` alone for
         NaN/inf input. :func:`describe_reasons` names them.
 
     Jitted (``jax.jit``) and vectorised: compiled once per batch shape, so
@@ -378,16 +438,19 @@ _CHUNK = 256
 
 
 @jax.jit
-def _path_points(robot: Robot, q_from, dq, s):
-    return _points(robot, q_from[None, :] + s[:, None] * dq[None, :])
+def _path_points(robot: Robot, q_from, dq, s, wires):
+    """Path points (k, n+1, 3) and wire distances (k, W) at path parameters s."""
+    pts, tcp = _points_and_tcp(robot, q_from[None, :] + s[:, None] * dq[None, :])
+    return pts, _wire_distances(wires, tcp)
 
 
 @jax.jit
-def _first_chunk(robot: Robot, q_from, dq, s, L):
-    """Path points of the first chunk and J_N at the target (one dispatch)."""
+def _first_chunk(robot: Robot, q_from, dq, s, L, wires):
+    """Path points and wire distances of the first chunk, and J_N at the target (one dispatch)."""
     j = jacobian_base(robot, q_from + dq)
     jn = jnp.concatenate([j[:3] / L, j[3:]], axis=0)
-    return _points(robot, q_from[None, :] + s[:, None] * dq[None, :]), jn
+    pts, dist = _path_points(robot, q_from, dq, s, wires)
+    return pts, jn, dist
 
 
 _CONSTS: dict = {}
@@ -488,12 +551,15 @@ def check_motion(robot: Robot, envelope: Envelope, q_from, q_to, speed, acc, pay
     n_s = path_samples(qf, qt, env.path_step)
     dq = qt - qf
     tight = float(0.5 * np.sum(np.abs(dq) / (n_s - 1) * reach))  # path_excursion_bound
+    wires = np.asarray(_wire_rows(env.wires))
+    # a wire's attachment point lies |o| beyond the TCP: its excursion bound adds |o| per joint
+    tight_wire = tight + 0.5 * float(np.sum(np.abs(dq))) / (n_s - 1) * np.linalg.norm(wires[:, 3:6], axis=1)
     s_all = np.linspace(0.0, 1.0, n_s)
     for start in range(0, n_s, _CHUNK):
         s = s_all[start : start + _CHUNK]
         s_pad = np.concatenate([s, np.full(_CHUNK - s.size, s[-1])])
         if start == 0:
-            pts, jn = _first_chunk(robot, qf, dq, s_pad, env.L)
+            pts, jn, dist = _first_chunk(robot, qf, dq, s_pad, env.L, wires)
             sig = float(np.linalg.svd(np.asarray(jn), compute_uv=False)[-1])
             if not sig >= env.sigma_min:
                 raise _refuse(
@@ -502,9 +568,25 @@ def check_motion(robot: Robot, envelope: Envelope, q_from, q_to, speed, acc, pay
                     f"at q = {_fmt(qt)} rad",
                 )
         else:
-            pts = _path_points(robot, qf, dq, s_pad)
+            pts, dist = _path_points(robot, qf, dq, s_pad, wires)
         _check_path_chunk(env, np.asarray(pts)[: s.size], s, qt, tight, n)
+        _check_wire_chunk(env, wires, np.asarray(dist)[: s.size], s, qt, tight_wire)
     return None
+
+
+def _check_wire_chunk(env: Envelope, wires, dist, s, qt, tight_wire):
+    """Refuse the first path sample where a wire leaves its range (dist (k, W), limits tightened per wire)."""
+    if not wires.shape[0]:
+        return
+    out = (dist < wires[:, 6] + tight_wire) | (dist > wires[:, 7] - tight_wire)
+    if np.any(out):
+        k, i = np.argwhere(out)[0]
+        raise _refuse(
+            "wire_range",
+            f"wire potentiometer {env.wire_names[i]!r}: anchor-to-attachment distance {dist[k, i]:.5f} m leaves its "
+            f"measuring range [{wires[i, 6]:g}, {wires[i, 7]:g}] m (path margin {tight_wire[i]:.6f}) "
+            f"at s = {s[k]:.6f} of the moveJ path to q = {_fmt(qt)} rad",
+        )
 
 
 def _check_path_chunk(env: Envelope, pts, s, qt, tight, n):

@@ -164,22 +164,42 @@ class WirePotentiometer(Sensor):
     The thesis's LX-PA sensor (seed 000 §4.1.2); volts to metres with
     :func:`potentiometer_volts_to_metres` (eq. 112). The differential reading is the
     exact change of distance |s_l − a| − |s_u − a| (not its projection).
+
+    ``range_m`` = (lo, hi) [m], optional: the anchor–attachment distances |s − a| over
+    which the wire measures (its stroke, from the datasheet, less a margin). A rig with
+    it refuses every pose and every motion that would take the wire outside
+    (:class:`stiffbayes.safety.Envelope` ``wires``): pulling a wire past its stroke
+    breaks the sensor.
     """
 
     anchor_base: jnp.ndarray
     offset_tool: jnp.ndarray
     sigma: jnp.ndarray | None
+    range_m: tuple | None = eqx.field(static=True, default=None)
     kind: ClassVar[str] = "wire_potentiometer"
 
-    def __init__(self, anchor_base, offset_tool=(0.0, 0.0, 0.0), sigma=None):
+    def __init__(self, anchor_base, offset_tool=(0.0, 0.0, 0.0), sigma=None, range_m=None):
         where = "WirePotentiometer"
         self.anchor_base = jnp.asarray(anchor_base, dtype=jnp.float64) if _traced(anchor_base) else jnp.asarray(_vec3(anchor_base, "anchor_base", where))
         self.offset_tool = _offset(offset_tool, where)
         self.sigma = _sigma(sigma, where)
+        self.range_m = _wire_range(range_m, where)
 
     @property
     def n_components(self) -> int:
         return 1
+
+
+def _wire_range(r, where):
+    if r is None:
+        return None
+    try:
+        a = np.asarray(r, dtype=np.float64)
+    except (TypeError, ValueError):
+        a = None
+    if a is None or a.shape != (2,) or not np.all(np.isfinite(a)) or not 0.0 <= a[0] < a[1]:
+        raise ConfigurationError(f"{where}: 'range_m' must be [lo, hi] metres with 0 <= lo < hi, got {r!r}")
+    return (float(a[0]), float(a[1]))
 
 
 class DialGauge(Sensor):
@@ -526,7 +546,7 @@ def potentiometer_metres_to_volts(x, v_supply, length):
 _KEYS = {
     "pose_tracker": {"type", "offset", "sigma"},
     "point_tracker": {"type", "offset", "sigma"},
-    "wire_potentiometer": {"type", "offset", "anchor", "sigma"},
+    "wire_potentiometer": {"type", "offset", "anchor", "sigma", "range"},
     "dial_gauge": {"type", "offset", "axis", "sigma"},
     "joint_encoders": {"type", "n", "sigma"},
 }
@@ -552,7 +572,8 @@ def sensor_from_dict(d: dict, *, n_joints: int | None = None, where: str = "sens
 
     Keys: ``type`` (pose_tracker | point_tracker | wire_potentiometer | dial_gauge |
     joint_encoders), ``offset`` [m, tool frame; default 0], ``anchor`` [m, base frame;
-    wire], ``axis`` [unit, base frame; dial], ``n`` (encoders; defaults to
+    wire], ``range`` [lo, hi] m (wire, optional: its measuring range of |s − a|),
+    ``axis`` [unit, base frame; dial], ``n`` (encoders; defaults to
     ``n_joints``), ``sigma`` (SI number, or ``"infer"``; absent = infer). Unknown
     keys are refused. Errors are :class:`DataError` naming ``where`` and the key.
     """
@@ -587,7 +608,12 @@ def sensor_from_dict(d: dict, *, n_joints: int | None = None, where: str = "sens
         if kind == "point_tracker":
             return PointTracker(off, sig)
         if kind == "wire_potentiometer":
-            return WirePotentiometer(_dict_vec3(d, "anchor", where, required=True), off, sig)
+            rng = d.get("range")
+            if rng is not None:
+                ok = isinstance(rng, list) and len(rng) == 2 and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in rng)
+                if not ok or not (np.all(np.isfinite(rng)) and 0 <= rng[0] < rng[1]):
+                    raise DataError(f"{where}: key 'range' must be [lo, hi] metres (anchor-to-attachment distance) with 0 <= lo < hi, got {rng!r}")
+            return WirePotentiometer(_dict_vec3(d, "anchor", where, required=True), off, sig, range_m=rng)
         axis = _dict_vec3(d, "axis", where, required=True)
         if np.linalg.norm(axis) < 1e-12:
             raise DataError(f"{where}: key 'axis' is a zero vector")
@@ -607,6 +633,8 @@ def sensor_to_dict(sensor: Sensor) -> dict:
         out["offset"] = [float(x) for x in sensor.offset_tool]
     if isinstance(sensor, WirePotentiometer):
         out["anchor"] = [float(x) for x in sensor.anchor_base]
+        if sensor.range_m is not None:
+            out["range"] = list(sensor.range_m)
     if isinstance(sensor, DialGauge):
         out["axis"] = [float(x) for x in sensor.axis_base]
     out["sigma"] = "infer" if sensor.sigma is None else float(sensor.sigma)
