@@ -433,9 +433,8 @@ def _jacobian_kernel(flat, offsets, a, a_rz, t):
 @_jacobian_kernel.def_vmap
 def _jacobian_kernel_vmap(axis_size, in_batched, flat, offsets, a, a_rz, t):
     if any(in_batched[1:]):  # one robot per batch element: the JAX core
-        args = (flat, offsets, a, a_rz, t)
-        bcast = [x if b else jnp.broadcast_to(x, (axis_size,) + x.shape) for x, b in zip(args, in_batched)]
-        return jax.vmap(_jacobian_any_jax)(*bcast), True
+        in_axes = tuple(0 if b else None for b in in_batched)
+        return jax.vmap(_jacobian_any_jax, in_axes=in_axes, axis_size=axis_size)(flat, offsets, a, a_rz, t), True
     return _jacobian_kernel(flat, offsets, a, a_rz, t), True  # q's batch axis is leading: more rows
 
 

@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .errors import ConfigurationError, SafetyError
+from .safety import _reach_bounds, _wire_distances, _wire_rows, check_motion, describe_reasons, pose_ok
 
 __all__ = ["UR_HOME", "home_pose", "reachable_from", "candidate_pool", "nearest_equivalent", "plan_route"]
 
@@ -31,7 +32,6 @@ def home_pose(robot, envelope, home=None) -> np.ndarray:
     """The home pose: ``home`` if given, the UR home for a UR robot, else the safe pose
     nearest to the middle of the joint ranges (out of 4096 seeded candidates)."""
     from .design import candidate_poses
-    from .safety import describe_reasons, pose_ok
 
     n = robot.n_joints
     if home is None and robot.name.lower().startswith("ur") and n == 6:
@@ -49,14 +49,6 @@ def home_pose(robot, envelope, home=None) -> np.ndarray:
     return q[int(np.argmin(np.sum((q - mid) ** 2, axis=1)))]
 
 
-def _reach_bounds(robot) -> np.ndarray:
-    """R_j: a bound on the distance of any checked point from joint axis j [m]
-    (the sum of the downstream placement translations and the tool offset)."""
-    t = np.linalg.norm(np.asarray(robot.placements)[:, :3, 3], axis=1)
-    down = np.concatenate([np.cumsum(t[::-1])[::-1][1:], [0.0]])
-    return down + float(np.linalg.norm(np.asarray(robot.tool)[:3, 3]))
-
-
 _PATH_SAMPLES = 192
 #: batch of pose_ok calls (the batch stiffbayes.design.candidate_poses uses: shared compilation)
 _POSE_BATCH = 1024
@@ -65,7 +57,6 @@ _POSE_BATCH = 1024
 @jax.jit
 def _path_ok_kernel(robot, z_min, box_lo, box_hi, reach, wires, q_from, q_to):
     from .kinematics import joint_frames
-    from .safety import _wire_distances
 
     s = jnp.linspace(0.0, 1.0, _PATH_SAMPLES)
 
@@ -101,8 +92,6 @@ def reachable_from(robot, envelope, q_from, q_to) -> np.ndarray:
     """
     q_to = np.atleast_2d(np.asarray(q_to, dtype=np.float64))
     env = envelope
-    from .safety import _wire_rows
-
     out = _path_ok_kernel(robot, float(env.table_z + env.clearance), jnp.asarray(env.box_lo), jnp.asarray(env.box_hi),
                           jnp.asarray(_reach_bounds(robot)), _wire_rows(env.wires), jnp.asarray(q_from, dtype=jnp.float64),
                           jnp.asarray(q_to))
@@ -116,8 +105,6 @@ def candidate_pool(robot, envelope, home, n: int, *, seed: int = 0, span: float 
     [home − span, home + span], filtered by :func:`stiffbayes.safety.pose_ok` and
     :func:`reachable_from`; fixed batch shapes (one compilation).
     """
-    from .safety import pose_ok
-
     home = np.asarray(home, dtype=np.float64)
     lo = np.maximum(np.asarray(robot.lower) + envelope.joint_margin, home - span)
     hi = np.minimum(np.asarray(robot.upper) - envelope.joint_margin, home + span)
@@ -167,8 +154,6 @@ def plan_route(robot, envelope, q_now, q_target, home, *, speed: float, acc: flo
     :func:`stiffbayes.safety.check_motion` (the first of :func:`_route_candidates` that
     does: direct, else through home and simple intermediate poses); SafetyError with
     the direct route's reason if none passes."""
-    from .safety import check_motion
-
     q_now = np.asarray(q_now, dtype=np.float64)
     target = np.asarray(q_target, dtype=np.float64)
     home = np.asarray(home, dtype=np.float64)

@@ -334,11 +334,6 @@ def _points_and_tcp(robot: Robot, q):
     return jnp.concatenate([frames[..., :, :3, 3], tcp[..., None, :3, 3]], axis=-2), tcp
 
 
-def _points(robot: Robot, q):
-    """Checked points (..., n+1, 3): joint-frame origins then the TCP, base frame."""
-    return _points_and_tcp(robot, q)[0]
-
-
 def _wire_rows(wires):
     """(W, 8) array of an envelope's wire rows (W may be 0)."""
     return jnp.reshape(jnp.asarray(wires, dtype=jnp.float64), (-1, 8)) if len(wires) else jnp.zeros((0, 8))
