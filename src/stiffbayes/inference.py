@@ -612,12 +612,14 @@ class LaplaceState(eqx.Module):
 
 
 @functools.lru_cache(maxsize=None)
-def _laplace_core(tools_key, num_draws, max_steps):
+def _laplace_core(tools_key, num_draws, max_steps, importance):
     tools = _TOOLS[tools_key]
     potential, constrain = tools["potential"], tools["constrain"]
 
+    spread = PSIS_SPREAD if importance else 1.0
+
     @jax.jit
-    def core(design, prior, u0, rng, spread):
+    def core(design, prior, u0, rng):
         fn = lambda u, _: potential(design, prior, u)
         sol = optx.minimise(fn, optx.BFGS(rtol=1e-10, atol=1e-10), u0, max_steps=max_steps, throw=False)
         u = sol.value
@@ -632,9 +634,10 @@ def _laplace_core(tools_key, num_draws, max_steps):
         draws = jax.vmap(lambda v: constrain(design, prior, v))(draws_u)
         ok = sol.result == optx.RESULTS.successful
         pe = potential(design, prior, u)
-        # log p(u|y) - log q(u) up to a constant, q = N(u*, H^-1): the importance weights
-        # (q = N(u*, spread^2 H^-1): log q = -|z|^2 / 2 + const)
-        log_w = -(jax.vmap(lambda v: potential(design, prior, v))(draws_u) - pe) + 0.5 * jnp.sum(z * z, axis=1)
+        log_w = None
+        if importance:
+            # log p(u|y) - log q(u) up to a constant, q = N(u*, spread^2 H^-1): log q = -|z|^2 / 2 + const
+            log_w = -(jax.vmap(lambda v: potential(design, prior, v))(draws_u) - pe) + 0.5 * jnp.sum(z * z, axis=1)
         return u, cov, draws, ok, sol.stats["num_steps"], pe, log_w
 
     return core
@@ -667,10 +670,9 @@ def laplace_fit(design: Design, prior: Prior, *, num_draws: int = 4000, seed: in
     tools = _model_info(design, prior, cfg)
     if u0 is None:
         u0 = tools["ravel"](_add_load_scale(_initial_point(design, prior), design, cfg))
-    core = _laplace_core(_tools_key(design, prior, cfg), int(num_draws), int(max_steps))
     use_is = bool(design.infer_names) if importance is None else bool(importance)
-    spread = PSIS_SPREAD if use_is else 1.0
-    u, cov, draws, ok, steps, pe, log_w = core(design, prior, jnp.asarray(u0), jax.random.PRNGKey(seed), jnp.asarray(spread))
+    core = _laplace_core(_tools_key(design, prior, cfg), int(num_draws), int(max_steps), use_is)
+    u, cov, draws, ok, steps, pe, log_w = core(design, prior, jnp.asarray(u0), jax.random.PRNGKey(seed))
     khat = ess = None
     if use_is:
         draws, khat, ess = _psis_resample(draws, np.asarray(log_w), seed)
