@@ -2,11 +2,30 @@
 
 from __future__ import annotations
 
+import jax
 import numpy as np
 
 from .errors import ConfigurationError
 
-__all__ = ["as_finite_array", "check_last_dim"]
+__all__ = ["as_finite_array", "check_last_dim", "is_traced", "vector3"]
+
+
+def is_traced(*xs) -> bool:
+    """Whether any leaf of ``xs`` is a JAX tracer (inside jit/vmap/grad: no value checks then)."""
+    return any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(xs))
+
+
+def vector3(x, name: str, where: str) -> np.ndarray:
+    """``x`` as a finite float64 3-vector, or a one-line ConfigurationError naming ``where`` and ``name``."""
+    try:
+        arr = np.asarray(x, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ConfigurationError(f"{where}: argument {name!r} is not numeric") from None
+    if arr.shape != (3,):
+        raise ConfigurationError(f"{where}: argument {name!r} must be a 3-vector, got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ConfigurationError(f"{where}: argument {name!r} has a non-finite value")
+    return arr
 
 
 def as_finite_array(x, name: str, *, ndim_min: int = 0) -> np.ndarray:

@@ -23,10 +23,10 @@ The pose dependence of w (through R) is what makes the exact equilibrium of
 from __future__ import annotations
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._validate import is_traced, vector3
 from .errors import ConfigurationError, DataError
 from .kinematics import fk
 
@@ -47,22 +47,6 @@ __all__ = [
 THESIS_MASS_KG = 1.904
 #: length of the thesis's cantilever [m] (seed 000 appendix 7.3: moment g·m·0.5)
 THESIS_CANTILEVER_M = 0.5
-
-
-def _is_traced(x) -> bool:
-    return any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(x))
-
-
-def _vector3(x, name: str, *, where: str) -> np.ndarray:
-    try:
-        arr = np.asarray(x, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise ConfigurationError(f"{where}: argument {name!r} is not numeric") from None
-    if arr.shape != (3,):
-        raise ConfigurationError(f"{where}: argument {name!r} must be a 3-vector, got shape {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise ConfigurationError(f"{where}: argument {name!r} has a non-finite value")
-    return arr
 
 
 def _scalar(x, name: str, *, where: str) -> float:
@@ -113,7 +97,7 @@ class HangingMass(eqx.Module):
 
     def __init__(self, mass, offset_tool=(0.0, 0.0, 0.0), *, label: str | None = None):
         where = "HangingMass"
-        if _is_traced((mass, offset_tool)):
+        if is_traced((mass, offset_tool)):
             self.mass = jnp.asarray(mass, dtype=jnp.float64)
             self.offset_tool = jnp.asarray(offset_tool, dtype=jnp.float64)
             self.label = label or "hanging mass"
@@ -121,7 +105,7 @@ class HangingMass(eqx.Module):
         m = _scalar(mass, "mass", where=where)
         if m < 0:
             raise ConfigurationError(f"{where}: argument 'mass' must be >= 0 kg, got {m}")
-        r = _vector3(offset_tool, "offset_tool", where=where)
+        r = vector3(offset_tool, "offset_tool", where)
         self.mass = jnp.asarray(m, dtype=jnp.float64)
         self.offset_tool = jnp.asarray(r)
         self.label = label if label else f"{m:.6g} kg at {_fmt(r)} m (tool)"
@@ -158,7 +142,7 @@ class ForcePull(eqx.Module):
 
     def __init__(self, force, direction_base, offset_tool=(0.0, 0.0, 0.0), *, payload=0.0, label: str | None = None):
         where = "ForcePull"
-        if _is_traced((force, direction_base, offset_tool, payload)):
+        if is_traced((force, direction_base, offset_tool, payload)):
             d = jnp.asarray(direction_base, dtype=jnp.float64)
             self.force = jnp.asarray(force, dtype=jnp.float64)
             self.direction_base = d / jnp.linalg.norm(d)
@@ -169,8 +153,8 @@ class ForcePull(eqx.Module):
         f = _scalar(force, "force", where=where)
         if f < 0:
             raise ConfigurationError(f"{where}: argument 'force' must be >= 0 N, got {f} (reverse 'direction_base' instead)")
-        d = _unit(_vector3(direction_base, "direction_base", where=where), "direction_base", where=where)
-        r = _vector3(offset_tool, "offset_tool", where=where)
+        d = _unit(vector3(direction_base, "direction_base", where), "direction_base", where=where)
+        r = vector3(offset_tool, "offset_tool", where)
         p = _scalar(payload, "payload", where=where)
         if p < 0:
             raise ConfigurationError(f"{where}: argument 'payload' must be >= 0 kg, got {p}")
@@ -229,7 +213,7 @@ def wrench_base(robot, load, q):
     ``load=None`` gives zeros.
     """
     q = jnp.asarray(q, dtype=jnp.float64)
-    if not _is_traced(q):
+    if not is_traced(q):
         _check_q(robot, q)
     f, r = force_and_offset(robot, load)
     return wrench_from_pose(fk(robot, q), f, r)

@@ -37,10 +37,10 @@ from __future__ import annotations
 from typing import ClassVar
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._validate import is_traced, vector3
 from .errors import ConfigurationError, DataError
 from .kinematics import fk, jacobian_base
 from .transforms import log_so3, skew
@@ -70,26 +70,10 @@ __all__ = [
 
 
 # ----------------------------------------------------------------- validation helpers
-def _traced(*xs) -> bool:
-    return any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(xs))
-
-
-def _vec3(x, name, where):
-    try:
-        a = np.asarray(x, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise ConfigurationError(f"{where}: argument {name!r} is not numeric") from None
-    if a.shape != (3,):
-        raise ConfigurationError(f"{where}: argument {name!r} must be a 3-vector, got shape {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise ConfigurationError(f"{where}: argument {name!r} has a non-finite value")
-    return a
-
-
 def _sigma(sigma, where):
     if sigma is None:
         return None
-    if _traced(sigma):
+    if is_traced(sigma):
         return jnp.asarray(sigma, dtype=jnp.float64)
     try:
         s = np.asarray(sigma, dtype=np.float64)
@@ -103,9 +87,9 @@ def _sigma(sigma, where):
 
 
 def _offset(offset_tool, where):
-    if _traced(offset_tool):
+    if is_traced(offset_tool):
         return jnp.asarray(offset_tool, dtype=jnp.float64)
-    return jnp.asarray(_vec3(offset_tool, "offset_tool", where))
+    return jnp.asarray(vector3(offset_tool, "offset_tool", where))
 
 
 # ----------------------------------------------------------------------- sensor types
@@ -180,7 +164,7 @@ class WirePotentiometer(Sensor):
 
     def __init__(self, anchor_base, offset_tool=(0.0, 0.0, 0.0), sigma=None, range_m=None):
         where = "WirePotentiometer"
-        self.anchor_base = jnp.asarray(anchor_base, dtype=jnp.float64) if _traced(anchor_base) else jnp.asarray(_vec3(anchor_base, "anchor_base", where))
+        self.anchor_base = jnp.asarray(anchor_base, dtype=jnp.float64) if is_traced(anchor_base) else jnp.asarray(vector3(anchor_base, "anchor_base", where))
         self.offset_tool = _offset(offset_tool, where)
         self.sigma = _sigma(sigma, where)
         self.range_m = _wire_range(range_m, where)
@@ -212,11 +196,11 @@ class DialGauge(Sensor):
 
     def __init__(self, axis_base, offset_tool=(0.0, 0.0, 0.0), sigma=None):
         where = "DialGauge"
-        if _traced(axis_base):
+        if is_traced(axis_base):
             e = jnp.asarray(axis_base, dtype=jnp.float64)
             self.axis_base = e / jnp.linalg.norm(e)
         else:
-            e = _vec3(axis_base, "axis_base", where)
+            e = vector3(axis_base, "axis_base", where)
             norm = float(np.linalg.norm(e))
             if norm < 1e-12:
                 raise ConfigurationError(f"{where}: argument 'axis_base' is a zero vector, expected a direction")
@@ -261,7 +245,7 @@ def _check_sensor(robot, sensor):
 
 
 def _check_joint_array(robot, x, name):
-    if _traced(x):
+    if is_traced(x):
         return jnp.asarray(x)
     a = np.asarray(x, dtype=np.float64)
     n = robot.n_joints
@@ -273,7 +257,7 @@ def _check_joint_array(robot, x, name):
 
 
 def _check_wrench(w):
-    if _traced(w):
+    if is_traced(w):
         return jnp.asarray(w)
     a = np.asarray(w, dtype=np.float64)
     if a.ndim == 0 or a.shape[-1] != 6:
