@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 import tempfile
+import tomllib
 from pathlib import Path
 from typing import Callable, Mapping
 
@@ -80,3 +81,18 @@ def atomic_write_bytes(path, data: bytes, *, error: type[StiffbayesError] = Conf
 def atomic_write_text(path, text: str, *, error: type[StiffbayesError] = ConfigurationError) -> Path:
     """Write ``text`` (UTF-8) to ``path`` atomically."""
     return atomic_write(path, lambda tmp: Path(tmp).write_text(text, encoding="utf-8"), error=error)
+
+
+def read_toml(path, what: str) -> tuple[Path, dict]:
+    """Read a TOML file for a loader: (path, document), or a one-line ConfigurationError
+    starting with the path (``<path>: <what> not found``, ``cannot read <what>``,
+    ``malformed TOML``)."""
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigurationError(f"{p}: {what} not found")
+    try:
+        return p, tomllib.loads(p.read_text())
+    except OSError as exc:
+        raise ConfigurationError(f"{p}: cannot read {what} ({exc.strerror})") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ConfigurationError(f"{p}: malformed TOML ({' '.join(str(exc).split())})") from None

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ._io import read_toml
 from .errors import ConfigurationError
 
 __all__ = [
@@ -270,15 +271,7 @@ def _prior_from_table(t, robot, where: str):
 
 def load_campaign_config(path) -> CampaignConfig:
     """Read a campaign TOML (see :func:`campaign_config_from_dict`); errors name the file."""
-    p = Path(path)
-    if not p.is_file():
-        raise ConfigurationError(f"{p}: campaign config not found")
-    try:
-        doc = tomllib.loads(p.read_text())
-    except OSError as exc:
-        raise ConfigurationError(f"{p}: cannot read ({exc.strerror})") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise ConfigurationError(f"{p}: malformed TOML ({' '.join(str(exc).split())})") from None
+    p, doc = read_toml(path, "campaign config")
     return campaign_config_from_dict(doc, where=str(p), base_dir=p.parent)
 
 

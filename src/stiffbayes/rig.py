@@ -44,11 +44,11 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 from pathlib import Path
 
 import numpy as np
 
+from ._io import read_toml
 from .errors import ConfigurationError, StiffbayesError
 from .loads import load_from_dict, load_to_dict
 from .robot import Robot
@@ -294,14 +294,5 @@ def load_rig(path) -> Rig:
         Missing/unreadable file, malformed TOML, unknown or bad keys, a load over the
         payload rating; one line, starting with the path.
     """
-    p = Path(path)
-    where = str(p)
-    if not p.is_file():
-        raise ConfigurationError(f"{where}: rig file not found")
-    try:
-        doc = tomllib.loads(p.read_text())
-    except OSError as exc:
-        raise ConfigurationError(f"{where}: cannot read rig file ({exc.strerror})") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise ConfigurationError(f"{where}: malformed TOML ({' '.join(str(exc).split())})") from None
-    return rig_from_dict(doc, where=where, base_dir=p.parent)
+    p, doc = read_toml(path, "rig file")
+    return rig_from_dict(doc, where=str(p), base_dir=p.parent)
