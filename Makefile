@@ -18,7 +18,7 @@ browser:
 # package is built against it, instead of in an isolated build environment.
 JAXLIB_PIN = $(shell grep -o '"jaxlib==[^"]*"' pyproject.toml | head -1 | tr -d '"')
 
-$(STAMP): pyproject.toml setup.py src/stiffbayes/_kinematics_cpu.cc
+$(STAMP): pyproject.toml setup.py src/stiffbayes/kinematics/_kinematics_cpu.cc
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q 'setuptools>=77' wheel '$(JAXLIB_PIN)'

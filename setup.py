@@ -1,6 +1,6 @@
 """Build of the optional compiled kernel (everything else is in pyproject.toml).
 
-``stiffbayes._kinematics_cpu`` is an XLA FFI handler for the batched base-frame
+``stiffbayes.kinematics._kinematics_cpu`` is an XLA FFI handler for the batched base-frame
 Jacobian on CPU. It needs the XLA FFI headers that jaxlib ships (a build requirement)
 and a C++17 compiler; if either is missing the package installs without it and
 ``jacobian_base`` runs its pure-JAX core instead (same results).
@@ -24,8 +24,8 @@ _include = _ffi_include_dir()
 _ext = []
 if _include is not None and os.environ.get("STIFFBAYES_BUILD_NATIVE", "1") != "0":
     _ext.append(Extension(
-        "stiffbayes._kinematics_cpu",
-        sources=["src/stiffbayes/_kinematics_cpu.cc"],
+        "stiffbayes.kinematics._kinematics_cpu",
+        sources=["src/stiffbayes/kinematics/_kinematics_cpu.cc"],
         language="c++",
         # -isystem: the jaxlib headers' own warnings are not ours; -ffp-contract=off: no
         # FMA contraction, so results do not depend on the instruction set picked at run time

@@ -3,7 +3,7 @@
 1. **Coverage**: a fixed truth (the shipped data set's k), a fixed design (UR5, point
    tracker at (0.1, 0, 0.05) m, 20 horizontal 40 N pulls + 20 hanging 4 kg masses = 120
    readings, σ = 1e-5 m known), N replicate data sets. The noise-free readings come
-   from the exact simulator (:class:`stiffbayes.backends.sim.SimulatedRobot`, gravity
+   from the exact simulator (:class:`stiffbayes.hardware.sim.SimulatedRobot`, gravity
    on, σ = 0), and each replicate adds N(0, σ²) to every differential reading — the
    distribution the simulated sensor produces (σ/√2 on each of the two absolute
    readings). The fit uses the default prior and the *linear* model (so the check
@@ -41,8 +41,9 @@ SIGMA = 1e-5
 def exact_readings(n_exp: int, *, seed: int = 7, offset=(0.1, 0.0, 0.05)):
     """Noise-free exact differential readings of the coverage design: a Dataset."""
     import stiffbayes as sb
-    from stiffbayes import data, loads, sensors
-    from stiffbayes.backends.sim import SimulatedRobot
+    from stiffbayes.data import table as data
+    from stiffbayes.hardware.sim import SimulatedRobot
+    from stiffbayes.mechanics import loads, sensors
 
     robot = sb.load_robot("ur5")
     rng = np.random.default_rng(seed)
@@ -63,8 +64,8 @@ def exact_readings(n_exp: int, *, seed: int = 7, offset=(0.1, 0.0, 0.05)):
 
 def replicate_designs(ds, n: int, seed: int):
     """The design of ``ds`` and n noisy replicates of its values: (design, prior, values (n, m))."""
-    from stiffbayes.model import design_from_dataset
-    from stiffbayes.priors import default_prior
+    from stiffbayes.inference.model import design_from_dataset
+    from stiffbayes.inference.priors import default_prior
 
     prior = default_prior(ds.meta.robot)
     design = design_from_dataset(ds, prior)
@@ -74,7 +75,7 @@ def replicate_designs(ds, n: int, seed: int):
 
 
 def coverage(method: str, n: int, seed: int, prob: float = 0.95, nuts=None):
-    from stiffbayes.inference import sample_design
+    from stiffbayes.inference.fits import sample_design
 
     design, prior, ys = replicate_designs(exact_readings(40), n, seed)
     sizes = (nuts or dict(num_chains=4, num_samples=500, num_warmup=500)) if method in ("nuts", "emcee") else dict(num_chains=1, num_samples=4000)
@@ -107,12 +108,12 @@ def coverage(method: str, n: int, seed: int, prob: float = 0.95, nuts=None):
 
 def concentration(sizes=(5, 10, 20, 40, 80, 160), n_rep: int = 50, seed: int = 11):
     """Mean relative half-width and error vs the number of experiments (exact-linear)."""
-    from stiffbayes.inference import sample_design
+    from stiffbayes.inference.fits import sample_design
 
     full = exact_readings(max(sizes), seed=13)
     out = []
     for e in sizes:
-        from stiffbayes import data
+        from stiffbayes.data import table as data
 
         sub = data.Dataset(frame=full.frame[full.frame.experiment < e].reset_index(drop=True), meta=full.meta)
         design, prior, ys = replicate_designs(sub, n_rep, seed + e)
@@ -129,7 +130,7 @@ def concentration(sizes=(5, 10, 20, 40, 80, 160), n_rep: int = 50, seed: int = 1
 
 def uninformed(seed: int = 3):
     """The tracked point on joint 6's axis: flag and prior width of k6 (NUTS)."""
-    from stiffbayes.inference import fit
+    from stiffbayes.inference.fits import fit
 
     ds = exact_readings(20, offset=(0.0, 0.0, 0.05))
     post = fit(ds, method="nuts", num_chains=4, num_samples=500, num_warmup=500, seed=seed, progress=False)

@@ -1,9 +1,9 @@
 """Design benchmark: how many experiments each strategy needs to reach ±10 % on every joint.
 
-Replicate simulated campaigns (``stiffbayes.campaign.run_campaign``, the real loop with
+Replicate simulated campaigns (``stiffbayes.campaign.loop.run_campaign``, the real loop with
 its store, safety layer and simulated robot) per strategy:
 
-- ``adaptive-A``, ``adaptive-D``: :func:`stiffbayes.design.next_experiment` with
+- ``adaptive-A``, ``adaptive-D``: :func:`stiffbayes.design.proposals.next_experiment` with
   criterion A (expected reduction of Σ Var(log k)) or D (linearised EIG) on the
   current Laplace posterior;
 - ``random``: a uniformly random candidate pose and load;
@@ -47,9 +47,9 @@ from pathlib import Path
 import numpy as np
 
 import stiffbayes  # noqa: F401  (float64)
-from stiffbayes import campaign as C
-from stiffbayes.priors import Prior
-from stiffbayes.rig import rig_from_dict
+from stiffbayes.campaign import loop as C
+from stiffbayes.campaign.rig import rig_from_dict
+from stiffbayes.inference.priors import Prior
 
 STRATEGIES = {
     "adaptive-A": dict(strategy="adaptive", criterion="A"),
@@ -193,7 +193,7 @@ def time_demo(args) -> int:
         t0 = time.perf_counter()
         proc = subprocess.run(cmd + ["demo", "--seed", str(args.seed), "--out", d, "--no-progress"], capture_output=True, text=True, env=env)
         wall = time.perf_counter() - t0
-        from stiffbayes.store import CampaignStore
+        from stiffbayes.campaign.store import CampaignStore
 
         with CampaignStore(Path(d) / "store.db", create=False) as st:
             n = int((st.experiments().status == "measured").sum())

@@ -26,12 +26,12 @@ import statistics
 import time
 from pathlib import Path
 
+import jax
 import numpy as np
 
-import jax
 import stiffbayes
-from stiffbayes import design as D
-from stiffbayes.rig import load_rig
+from stiffbayes.campaign.rig import load_rig
+from stiffbayes.design import proposals as D
 
 ROOT = Path(__file__).resolve().parents[1]
 

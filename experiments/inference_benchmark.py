@@ -40,7 +40,8 @@ SIGMA = 2e-6
 
 def dataset(n_readings: int, seed: int = 0):
     import stiffbayes as sb
-    from stiffbayes import data, loads, sensors
+    from stiffbayes.data import table as data
+    from stiffbayes.mechanics import loads, sensors
 
     robot = sb.load_robot("ur5")
     n_exp = max(1, int(np.ceil(n_readings / 3)))
@@ -62,7 +63,7 @@ def min_ess(post) -> float:
 
 
 def bench_nuts_vs_emcee(ds):
-    from stiffbayes.inference import fit
+    from stiffbayes.inference.fits import fit
 
     out = {}
     t, c = time.perf_counter(), time.process_time()
@@ -96,7 +97,7 @@ def bench_nuts_vs_emcee(ds):
 
 
 def bench_scaling(sizes=(10, 100, 1000)):
-    from stiffbayes.inference import fit
+    from stiffbayes.inference.fits import fit
 
     rows = []
     for m in sizes:
@@ -117,8 +118,8 @@ def bench_scaling(sizes=(10, 100, 1000)):
 
 
 def bench_laplace_update(n_start=30, n_updates=10):
-    from stiffbayes import data
-    from stiffbayes.inference import laplace_start, laplace_update
+    from stiffbayes.data import table as data
+    from stiffbayes.inference.fits import laplace_start, laplace_update
 
     full = dataset(3 * (n_start + n_updates), seed=99)
     frame = full.frame

@@ -44,11 +44,11 @@ sys.path.insert(0, str(ROOT / "tests"))
 
 import jax  # noqa: E402
 import pinocchio as pin  # noqa: E402
+from pin_oracle import pinocchio_model  # noqa: E402
 
 import stiffbayes as sb  # noqa: E402
-from stiffbayes import _native  # noqa: E402
-from stiffbayes import kinematics as kin  # noqa: E402
-from pin_oracle import pinocchio_model  # noqa: E402
+from stiffbayes.kinematics import _native  # noqa: E402
+from stiffbayes.kinematics import chain as kin  # noqa: E402
 
 
 def _best(fn, repeats):

@@ -3,7 +3,7 @@
 Writes ``src/stiffbayes/datasets/thesis_like.{csv,toml,json}``:
 
 - robot: UR5 (``load_robot("ur5")``), exact elastostatic simulator with the links'
-  weight (:class:`stiffbayes.backends.sim.SimulatedRobot`), hidden true stiffness
+  weight (:class:`stiffbayes.hardware.sim.SimulatedRobot`), hidden true stiffness
   ``K_TRUE`` (recorded in the ``.json`` provenance, never in the table);
 - sensor: a wire potentiometer (seed 000 §4.1.2) anchored on the table, its wire
   attached at the cantilever tip (0.5 m along tool x, so that joint 6 is seen),
@@ -27,8 +27,11 @@ from pathlib import Path
 import numpy as np
 
 import stiffbayes as sb
-from stiffbayes import data, loads, protocols, safety, sensors
-from stiffbayes.backends.sim import SimulatedRobot
+from stiffbayes.data import table as data
+from stiffbayes.design import protocols
+from stiffbayes.hardware import safety
+from stiffbayes.hardware.sim import SimulatedRobot
+from stiffbayes.mechanics import loads, sensors
 
 K_TRUE = [1.3e5, 9.0e4, 6.0e4, 1.6e4, 1.2e4, 1.0e4]
 SIGMA = 2.0e-5
@@ -69,7 +72,7 @@ def build():
         "cantilever, 1.904 kg mass at 24 poses of the thesis's dexterity zones (4 blocks of 6 similar poses) "
         "and at 16 random poses, plus a 40 N horizontal pull at the same 16 poses.",
         "generator": "experiments/make_shipped_dataset.py",
-        "simulator": "stiffbayes.backends.sim.SimulatedRobot (exact equilibrium with gravity)",
+        "simulator": "stiffbayes.hardware.sim.SimulatedRobot (exact equilibrium with gravity)",
         "seed": SEED,
         "k_true_Nm_per_rad": K_TRUE,
         "sigma_true_m": SIGMA,

@@ -15,7 +15,7 @@ elastostatic model with the links' weight, true stiffness hidden):
 1. the dexterity map of k_F(J_N)^-1 over (θ2, θ3) with θ1 = 0, θ4..θ6 = 45°
    (eq. 118-119, Figure 26) and the thesis's zones Z1c, Z2c drawn on it;
 2. ``N`` configurations inside the zones and ``N`` outside them
-   (:func:`stiffbayes.protocols.thesis_design`), the thesis's load;
+   (:func:`stiffbayes.design.protocols.thesis_design`), the thesis's load;
 3. three sensors read at the same states: the wire potentiometer (1 component, wire
    to the flange centre), a laser tracker (3 components, reflector 0.1 m out on the
    cantilever) and a 6-D pose tracker at the TCP (§5.4: one test suffices for the
@@ -46,10 +46,12 @@ from pathlib import Path
 import numpy as np
 
 import stiffbayes as sb
-from stiffbayes import classical, data, sensors
-from stiffbayes.backends.sim import SimulatedRobot
-from stiffbayes.loads import wrench_base
-from stiffbayes.protocols import THESIS_L, THESIS_ZONES_DEG, thesis_design
+from stiffbayes.data import table as data
+from stiffbayes.design.protocols import THESIS_L, THESIS_ZONES_DEG, thesis_design
+from stiffbayes.hardware.sim import SimulatedRobot
+from stiffbayes.inference import classical
+from stiffbayes.mechanics import sensors
+from stiffbayes.mechanics.loads import wrench_base
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -78,14 +80,14 @@ def _atomic_write(path: Path, text_or_bytes) -> None:
 def dexterity(robot):
     """The map of Figure 26 and how dexterous the thesis's zones are in this model."""
     try:
-        from stiffbayes.dexterity import dexterity_map
+        from stiffbayes.kinematics.dexterity import dexterity_map
 
         dmap = dexterity_map(
             robot, (1, 2), n=(145, 73), ranges=((np.deg2rad(-270), np.deg2rad(90)), (-np.pi, np.pi)), length=THESIS_L
         )
         a, b, v = dmap.values_a, dmap.values_b, np.asarray(dmap.inverse_condition)
     except ImportError:  # computed here with eq. 118 when the dexterity module is absent
-        from stiffbayes.protocols import inverse_condition_normalised
+        from stiffbayes.design.protocols import inverse_condition_normalised
 
         a, b = np.deg2rad(np.linspace(-270, 90, 145)), np.linspace(-np.pi, np.pi, 73)
         q = np.zeros((a.size, b.size, 6))

@@ -1,7 +1,7 @@
 """Simulation-based calibration (Talts et al. 2018) of the stiffness fits.
 
 For i = 1..N: draw θ_i from the prior, simulate readings y_i from the model (numpyro's
-prior predictive of :func:`stiffbayes.model.stiffness_model`), fit y_i, and record the
+prior predictive of :func:`stiffbayes.inference.model.stiffness_model`), fit y_i, and record the
 rank of θ_i among L (thinned, ~independent) posterior draws. If the fit computes the
 posterior of the model correctly, every rank is uniform on {0..L}; each parameter's
 rank histogram (B bins) is tested with a χ² test (p > 0.01 passes).
@@ -42,9 +42,10 @@ RESULTS = Path(__file__).resolve().parent / "results"
 def sbc_design(prior_kind: str = "moderate", *, sigma_known: float | None = None, n_exp: int = 10):
     """The fixed SBC design and its prior: (design, prior, robot)."""
     import stiffbayes as sb
-    from stiffbayes import data, loads, sensors
-    from stiffbayes.model import design_from_dataset
-    from stiffbayes.priors import default_prior
+    from stiffbayes.data import table as data
+    from stiffbayes.inference.model import design_from_dataset
+    from stiffbayes.inference.priors import default_prior
+    from stiffbayes.mechanics import loads, sensors
 
     robot = sb.load_robot("ur5")
     rng = np.random.default_rng(12345)
@@ -71,8 +72,8 @@ def simulate(design, prior, n: int, seed: int):
     import jax
     import numpyro
 
-    from stiffbayes.model import stiffness_model
-    from stiffbayes.priors import compliance_moments
+    from stiffbayes.inference.model import stiffness_model
+    from stiffbayes.inference.priors import compliance_moments
 
     if prior.space == "log_k":
         out = numpyro.infer.Predictive(stiffness_model, num_samples=n)(jax.random.PRNGKey(seed), design, prior)
@@ -118,7 +119,7 @@ def run_sbc(method="nuts", *, n=100, n_draws=99, bins=10, seed=0, prior_kind=Non
     the Laplace fit's importance correction (None: its default, on when σ is
     inferred; False: the plain Gaussian approximation, whose σ ranks fail).
     """
-    from stiffbayes.inference import sample_design
+    from stiffbayes.inference.fits import sample_design
 
     if prior_kind is None:
         prior_kind = "compliance" if method == "exact-linear" else "moderate"

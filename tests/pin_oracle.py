@@ -46,7 +46,7 @@ def toml_path(robot_name_or_toml_path) -> Path:
     s = str(robot_name_or_toml_path)
     if s.endswith(".toml"):
         return Path(s)
-    return Path(str(resources.files("stiffbayes.robots") / f"{s}.toml"))
+    return Path(str(resources.files("stiffbayes.kinematics.robots") / f"{s}.toml"))
 
 
 def _rx(t):

@@ -1,4 +1,4 @@
-"""The campaign loop (stiffbayes.campaign): store contents, resume, routes, stopping rule.
+"""The campaign loop (stiffbayes.campaign.loop): store contents, resume, routes, stopping rule.
 
 Everything runs on the simulated UR5 with the exact elastostatic model; the oracles are
 the store's own measurement table refitted independently, the safety layer's
@@ -14,10 +14,10 @@ import numpy as np
 import pytest
 
 import stiffbayes  # noqa: F401  (float64)
-from stiffbayes import campaign as C
+from stiffbayes.campaign import loop as C
+from stiffbayes.campaign.rig import rig_from_dict
+from stiffbayes.campaign.store import CampaignStore, StoreError, export_table, integrity_check
 from stiffbayes.errors import ConfigurationError, HardwareError, SafetyError
-from stiffbayes.rig import rig_from_dict
-from stiffbayes.store import CampaignStore, StoreError, export_table, integrity_check
 
 # two sensors, so that an experiment has two reading transactions (a kill can fall between)
 RIG = {
@@ -72,7 +72,7 @@ def test_result_and_store(done):
     # value = loaded - unloaded, exactly as read
     np.testing.assert_array_equal(reads["value"].to_numpy(), reads["loaded"].to_numpy() - reads["unloaded"].to_numpy())
     # the stored wrench is the model wrench of the stored load at the stored (actual) pose
-    from stiffbayes.loads import load_from_dict, wrench_base
+    from stiffbayes.mechanics.loads import load_from_dict, wrench_base
 
     for r in exps.itertuples():
         w = np.asarray(wrench_base(cfg.rig.robot, load_from_dict(r.load), r.q))
@@ -85,7 +85,7 @@ def test_result_and_store(done):
 
 def test_posterior_equals_independent_fit_of_exported_table(done, tmp_path):
     """The campaign's posterior is the fit of its exported measurement table (MAP to 1e-6)."""
-    from stiffbayes.inference import fit
+    from stiffbayes.inference.fits import fit
 
     cfg, res, path = done
     table, _ = export_table(path, tmp_path / "data.csv")
@@ -95,7 +95,7 @@ def test_posterior_equals_independent_fit_of_exported_table(done, tmp_path):
 
 def test_export_cli_writes_the_measurement_table(done, tmp_path, capsys):
     from stiffbayes.cli import main
-    from stiffbayes.data import read_table
+    from stiffbayes.data.table import read_table
 
     cfg, res, path = done
     with pytest.raises(SystemExit) as exc:
@@ -109,7 +109,7 @@ def test_export_cli_writes_the_measurement_table(done, tmp_path, capsys):
 
 
 def test_every_measured_pose_was_a_safe_route(done):
-    from stiffbayes.safety import check_motion, pose_ok
+    from stiffbayes.hardware.safety import check_motion, pose_ok
 
     cfg, res, path = done
     rig = cfg.rig
@@ -233,7 +233,7 @@ WIRE = {"type": "wire_potentiometer", "anchor": [0.5, 0.3, 0.0], "offset": [0.2,
 def test_reachable_from_is_sound_against_check_motion(wire):
     """Every path the batched filter accepts passes the safety layer's own path check
     (also with a ranged wire potentiometer on the rig)."""
-    from stiffbayes.safety import check_motion, pose_ok
+    from stiffbayes.hardware.safety import check_motion, pose_ok
 
     rig = rig_from_dict({**RIG, "sensors": {**RIG["sensors"], "wire": WIRE}} if wire else RIG, where="test rig")
     robot, env = rig.robot, rig.envelope
@@ -317,7 +317,7 @@ def test_operator_load_handler():
 
 
 def test_real_robot_does_not_move_unless_armed(tmp_path):
-    from stiffbayes.backends.sim import SimulatedRobot, SimulatedSensor
+    from stiffbayes.hardware.sim import SimulatedRobot, SimulatedSensor
 
     cfg = _config()
     rig = cfg.rig

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from stiffbayes.store import CampaignStore, export_table, integrity_check
+from stiffbayes.campaign.store import CampaignStore, export_table, integrity_check
 
 CONFIG = """
 store = "kill.db"

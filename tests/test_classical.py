@@ -1,6 +1,6 @@
 """The thesis's classical methods (seed 000 eq. 94-105, 121) against exact oracles.
 
-Data are generated with the linear model of :func:`stiffbayes.sensors.design_matrix`
+Data are generated with the linear model of :func:`stiffbayes.mechanics.sensors.design_matrix`
 (value = H x, x = 1/k), for which both methods are exact without noise.
 """
 
@@ -11,10 +11,12 @@ import numpy as np
 import pytest
 
 import stiffbayes as sb
-from stiffbayes import classical, data, sensors
+from stiffbayes.data import table as data
+from stiffbayes.design.protocols import inverse_condition_normalised
 from stiffbayes.errors import ConfigurationError, DataError
-from stiffbayes.loads import THESIS_LOAD, wrench_base
-from stiffbayes.protocols import inverse_condition_normalised
+from stiffbayes.inference import classical
+from stiffbayes.mechanics import sensors
+from stiffbayes.mechanics.loads import THESIS_LOAD, wrench_base
 
 K_TRUE = np.array([1.2e5, 0.9e5, 4.0e4, 1.1e4, 0.8e4, 1.3e4])
 

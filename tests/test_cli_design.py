@@ -9,10 +9,10 @@ import arviz as az
 import numpy as np
 import pytest
 
+from stiffbayes.campaign.rig import load_rig
 from stiffbayes.cli import main
-from stiffbayes.posterior import Posterior
-from stiffbayes.rig import load_rig
-from stiffbayes.safety import pose_ok
+from stiffbayes.hardware.safety import pose_ok
+from stiffbayes.inference.posterior import Posterior
 
 RIG_PATH = Path(__file__).resolve().parents[1] / "examples" / "rig_sim.toml"
 

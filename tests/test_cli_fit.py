@@ -6,10 +6,10 @@ import shutil
 import numpy as np
 import pytest
 
-from stiffbayes.classical import fit_classical
 from stiffbayes.cli import main
-from stiffbayes.data import read_table
-from stiffbayes.datasets import example_info, example_table_path
+from stiffbayes.data.examples import example_info, example_table_path
+from stiffbayes.data.table import read_table
+from stiffbayes.inference.classical import fit_classical
 
 JOINT_KEYS = ["joint", "median", "mean", "sd", "ci_low", "ci_high", "rel_halfwidth", "r_hat", "ess_bulk", "identified"]
 

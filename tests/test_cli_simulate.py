@@ -8,8 +8,9 @@ import sys
 import numpy as np
 import pytest
 
-from stiffbayes import data, sensors
 from stiffbayes.cli import main
+from stiffbayes.data import table as data
+from stiffbayes.mechanics import sensors
 
 K = "1e5,1e5,5e4,1e4,1e4,1e4"
 

@@ -14,9 +14,10 @@ import pandas as pd
 import pytest
 
 import stiffbayes as sb
-from stiffbayes import data, sensors
+from stiffbayes.data import table as data
 from stiffbayes.errors import ConfigurationError, DataError
-from stiffbayes.loads import THESIS_LOAD, ForcePull, load_to_dict
+from stiffbayes.mechanics import sensors
+from stiffbayes.mechanics.loads import THESIS_LOAD, ForcePull, load_to_dict
 
 
 @pytest.fixture(scope="module")
@@ -206,7 +207,7 @@ def test_sidecar_problems(tmp_path, dataset):
 def test_robot_path_relative_to_the_sidecar(tmp_path, robot):
     from importlib import resources
 
-    src = resources.files("stiffbayes.robots") / "ur5.toml"
+    src = resources.files("stiffbayes.kinematics.robots") / "ur5.toml"
     (tmp_path / "robots").mkdir()
     mine = tmp_path / "robots" / "myarm.toml"
     mine.write_text(src.read_text().replace('name = "ur5"', 'name = "myarm"'))

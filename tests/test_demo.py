@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from stiffbayes.campaign import demo_config
-from stiffbayes.posterior import Posterior
-from stiffbayes.store import CampaignStore, integrity_check
+from stiffbayes.campaign.loop import demo_config
+from stiffbayes.campaign.store import CampaignStore, integrity_check
+from stiffbayes.inference.posterior import Posterior
 
 
 def _cli() -> list[str]:

@@ -17,14 +17,14 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from stiffbayes import criteria
-from stiffbayes import design as D
+from stiffbayes.campaign.rig import Task, load_rig
+from stiffbayes.design import criteria
+from stiffbayes.design import proposals as D
 from stiffbayes.errors import ConfigurationError, SafetyError
-from stiffbayes.loads import ForcePull, HangingMass, wrench_base
-from stiffbayes.rig import Task, load_rig
-from stiffbayes.robots import load_robot
-from stiffbayes.safety import pose_ok
-from stiffbayes.sensors import PointTracker, WirePotentiometer, design_matrix
+from stiffbayes.hardware.safety import pose_ok
+from stiffbayes.kinematics.robots import load_robot
+from stiffbayes.mechanics.loads import ForcePull, HangingMass, wrench_base
+from stiffbayes.mechanics.sensors import PointTracker, WirePotentiometer, design_matrix
 
 RIG_PATH = Path(__file__).resolve().parents[1] / "examples" / "rig_sim.toml"
 
@@ -216,7 +216,7 @@ def test_next_experiment_picks_the_best_candidate(rig):
 
 
 def test_offline_design_is_d_optimal(rig):
-    from stiffbayes.priors import default_prior
+    from stiffbayes.inference.priors import default_prior
 
     prior = default_prior(rig.robot)
     mean = np.asarray(prior.log_k_mean)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 import stiffbayes as sb
-from stiffbayes import dexterity as dx
+from stiffbayes.kinematics import dexterity as dx
 
 L_THESIS = 0.8488  # m, seed 000 §5.2.1 ("L = 0,8488 meter" for the UR5)
 

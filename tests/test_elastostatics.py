@@ -5,7 +5,7 @@ import pytest
 from pin_oracle import pin_gravity, pinocchio_model
 
 import stiffbayes as sb
-from stiffbayes.elastostatics import (
+from stiffbayes.mechanics.elastostatics import (
     complementary_stiffness,
     compliance_cartesian,
     deflection_differential_linear,
@@ -19,7 +19,7 @@ from stiffbayes.elastostatics import (
     stiffness_cartesian,
     tcp_deflection_linear,
 )
-from stiffbayes.loads import THESIS_LOAD, ForcePull, HangingMass, wrench_base
+from stiffbayes.mechanics.loads import THESIS_LOAD, ForcePull, HangingMass, wrench_base
 
 K_UR5 = np.array([1.0e5, 1.0e5, 5.0e4, 1.0e4, 1.0e4, 1.0e4])
 

@@ -18,7 +18,7 @@ import rtde_receive
 from scipy.spatial.transform import Rotation
 
 import stiffbayes
-from stiffbayes.testing import rtde_protocol as rp
+from stiffbayes.hardware import rtde as rp
 from stiffbayes.testing.fake_ur import HOME_Q, FakeURController
 
 WRENCH = [1.5, -2.0, -18.7, 0.11, -0.05, 0.02]  # N, N m at the TCP, base frame

@@ -1,4 +1,4 @@
-"""stiffbayes.hardware without a controller: the [hardware] table, prompts, arming, dry run.
+"""stiffbayes.campaign.hardware_session without a controller: the [hardware] table, prompts, arming, dry run.
 
 The campaign runs against the fake UR controller are in test_hardware_campaign.py;
 here the parts that need no network: validation of the rig's [hardware] table
@@ -21,14 +21,16 @@ import numpy as np
 import pytest
 
 import stiffbayes
-from stiffbayes import hardware
-from stiffbayes.backends.sim import SimulatedRobot
-from stiffbayes.backends.ur import movej_duration
-from stiffbayes.campaign import CampaignConfig, CampaignSettings
+from stiffbayes.campaign import hardware_session as hardware
+from stiffbayes.campaign.loop import CampaignConfig, CampaignSettings
+from stiffbayes.campaign.rig import load_rig, rig_from_dict
 from stiffbayes.errors import ConfigurationError, HardwareError, SafetyError
-from stiffbayes.loads import ForcePull, HangingMass
-from stiffbayes.rig import load_rig, rig_from_dict
-from stiffbayes.safety import SafeRobot
+from stiffbayes.hardware.guard import GuardedRobot
+from stiffbayes.hardware.prompts import PromptLoadHandler
+from stiffbayes.hardware.safety import SafeRobot
+from stiffbayes.hardware.sim import SimulatedRobot
+from stiffbayes.hardware.ur import movej_duration
+from stiffbayes.mechanics.loads import ForcePull, HangingMass
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "rig.toml"
 
@@ -64,7 +66,7 @@ def test_the_shipped_rig_is_the_thesis_setup(example):
     text = EXAMPLE.read_text()
     assert re.search(r"^# \[loads\.pull_x\]", text, re.M) and 'type = "force_pull"' in text
     # the calibration of eq. 112 parses into the serial sensor (nothing is opened)
-    from stiffbayes.backends.serial_sensor import SerialSensor
+    from stiffbayes.hardware.serial_sensor import SerialSensor
 
     s = SerialSensor.from_config(hw.sensors["wire"], open=False)
     assert not s.is_open
@@ -166,13 +168,13 @@ def test_prompt_load_handler_confirms_then_loads_and_aborts(sim):
     env = load_rig(EXAMPLE).envelope
     safe = SafeRobot(robot, ur5, env, armed=True, is_real=False)
     asked = []
-    handler = hardware.PromptLoadHandler(lambda m: asked.append(m) or "", timeout_s=1.0)
+    handler = PromptLoadHandler(lambda m: asked.append(m) or "", timeout_s=1.0)
     load = HangingMass(1.904, (0.5, 0.0, 0.0))
     handler.apply(safe, load, "mass")
     assert robot.current_load is load and safe.payload_kg == pytest.approx(1.904) and asked[-1].startswith("Hang")
     handler.remove(safe, load, "mass")
     assert robot.current_load is None and asked[-1].startswith("Remove")
-    abort = hardware.PromptLoadHandler(lambda m: "a", timeout_s=1.0)
+    abort = PromptLoadHandler(lambda m: "a", timeout_s=1.0)
     with pytest.raises(HardwareError, match="operator aborted"):
         abort.apply(safe, load, "mass")
     assert robot.current_load is None  # nothing was applied
@@ -187,14 +189,14 @@ def test_guarded_robot_moves_only_armed_and_confirmed(sim):
     q = np.array([0.1, -1.5, 1.5, -1.5, -1.5, 0.1])
     n0 = robot.n_moves
     with pytest.raises(SafetyError, match="not armed") as info:
-        hardware.GuardedRobot(robot, armed=False).move_joints(q)
+        GuardedRobot(robot, armed=False).move_joints(q)
     assert info.value.check == "not_armed"
     asked = []
-    declined = hardware.GuardedRobot(robot, armed=True, confirm=lambda m: asked.append(m) or False)
+    declined = GuardedRobot(robot, armed=True, confirm=lambda m: asked.append(m) or False)
     with pytest.raises(SafetyError, match="did not confirm"):
         declined.move_joints(q)
     assert robot.n_moves == n0 and "ARMED" in asked[0]
-    ok = hardware.GuardedRobot(robot, armed=True, confirm=lambda m: asked.append(m) or True)
+    ok = GuardedRobot(robot, armed=True, confirm=lambda m: asked.append(m) or True)
     ok.move_joints(q, speed=0.5, acceleration=1.0)
     ok.move_joints(q + 0.01)
     assert robot.n_moves == n0 + 2 and len(asked) == 2  # asked once

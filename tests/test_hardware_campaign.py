@@ -1,5 +1,5 @@
 """Campaigns on hardware: the real ur_rtde client against the fake UR controller, the
-real pyserial against a pty device, the campaign loop of stiffbayes.campaign.
+real pyserial against a pty device, the campaign loop of stiffbayes.campaign.loop.
 
 One fake controller (module scope) runs the simulated elastostatic UR5
 (``SimPlant``: the exact model with gravity, a hidden true stiffness) with motions
@@ -27,12 +27,14 @@ import numpy as np
 import pytest
 
 import stiffbayes
-from stiffbayes import hardware
-from stiffbayes.campaign import draw_true_stiffness, run_campaign as plain_run_campaign
+from stiffbayes.campaign import hardware_session as hardware
+from stiffbayes.campaign.loop import draw_true_stiffness
+from stiffbayes.campaign.loop import run_campaign as plain_run_campaign
+from stiffbayes.campaign.store import CampaignStore, integrity_check
 from stiffbayes.errors import HardwareError, SafetyError
-from stiffbayes.loads import HangingMass, wrench_base
-from stiffbayes.sensors import WirePotentiometer, design_matrix
-from stiffbayes.store import CampaignStore, integrity_check
+from stiffbayes.hardware.prompts import ForceRigLoadHandler
+from stiffbayes.mechanics.loads import HangingMass, wrench_base
+from stiffbayes.mechanics.sensors import WirePotentiometer, design_matrix
 from stiffbayes.testing.fake_serial import FakeSerialDevice, PoseWire
 from stiffbayes.testing.fake_ur import HOME_Q, FakeURController
 
@@ -231,7 +233,7 @@ def assert_nothing_measured_across(exps, times):
 
 # ======================================================================= tests
 def test_whole_campaign_reaches_its_stopping_rule_and_writes_a_report(rigdir, fake, ur5, k_true):
-    from stiffbayes.report import write_report
+    from stiffbayes.campaign.report import write_report
 
     with device(fake) as dev:
         cfg, store = make_config(rigdir, fake, dev.port)
@@ -417,7 +419,7 @@ def test_automatic_force_rig_applies_the_load(rigdir, fake, ur5):
         (rigdir / "rig.toml").write_text(rig)
         backends = hardware.build_backends(cfg, armed=True, confirmed=True)
         try:
-            assert isinstance(backends.load_handler, hardware.ForceRigLoadHandler)
+            assert isinstance(backends.load_handler, ForceRigLoadHandler)
             load = HangingMass(MASS, OFFSET)
             backends.load_handler.apply(backends.robot, load, "mass_1904g")
             np.testing.assert_allclose(fake.state()["tcp_force"][:3], [0.0, 0.0, -MASS * 9.80665], atol=1e-9)

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 import stiffbayes as sb
-from stiffbayes.kinematics import ik
-from stiffbayes.transforms import log_so3
+from stiffbayes.kinematics.chain import ik
+from stiffbayes.kinematics.transforms import log_so3
 
 N_REACH = 12
 

@@ -15,11 +15,19 @@ import numpy as np
 import pytest
 
 import stiffbayes as sb
-from stiffbayes import data, loads, sensors
+from stiffbayes.data import table as data
 from stiffbayes.errors import ConfigurationError
-from stiffbayes.inference import exact_linear_posterior, fit, fit_design, laplace_fit, laplace_start, laplace_update
-from stiffbayes.model import design_from_dataset
-from stiffbayes.priors import default_prior
+from stiffbayes.inference.fits import (
+    exact_linear_posterior,
+    fit,
+    fit_design,
+    laplace_fit,
+    laplace_start,
+    laplace_update,
+)
+from stiffbayes.inference.model import design_from_dataset
+from stiffbayes.inference.priors import default_prior
+from stiffbayes.mechanics import loads, sensors
 
 K_TRUE = np.array([1.2e5, 0.8e5, 4.0e4, 1.5e4, 0.9e4, 1.1e4])
 SIGMA = 2e-6
@@ -87,7 +95,7 @@ def test_nuts_agrees_with_exact_linear(oracle_case):
     assert post.diagnostics()["divergences"] == 0
     _check_against_oracle(post, mean, sd, "nuts")
     # the same compiled sampler serves a second data set of the same padded shape
-    from stiffbayes.inference import _Config, _nuts_runner, _tools_key
+    from stiffbayes.inference.fits import _Config, _nuts_runner, _tools_key
 
     before = _nuts_runner.cache_info().currsize
     ds2 = make_dataset(ds.meta.robot, 19, seed=8)  # 57 readings, same bucket of 64
@@ -122,7 +130,7 @@ def test_laplace_update_equals_a_full_fit_and_reuses_the_compilation(robot):
     first = data.Dataset(frame=frame[frame.experiment < 10].reset_index(drop=True), meta=full.meta)
     rest = data.Dataset(frame=frame[frame.experiment >= 10].reset_index(drop=True), meta=full.meta)
     st = laplace_start(first, num_draws=500)
-    from stiffbayes.inference import _laplace_core
+    from stiffbayes.inference.fits import _laplace_core
 
     n_before = _laplace_core.cache_info().currsize
     st2 = laplace_update(st, rest)
@@ -213,7 +221,7 @@ def test_inferred_sigma(robot):
 
 def test_psis_resampling_reproduces_the_target():
     """Draws from N(0, 1) reweighted to the target N(0.5, 0.8²): log w = log p - log q."""
-    from stiffbayes.inference import _psis_resample
+    from stiffbayes.inference.fits import _psis_resample
 
     rng = np.random.default_rng(0)
     x = rng.standard_normal(20000)
@@ -239,7 +247,7 @@ def test_bad_arguments(robot):
     with pytest.raises(ConfigurationError, match="num_samples"):
         fit(ds, method="laplace", num_samples=0)
     with pytest.raises(ConfigurationError, match="3 joints"):
-        fit(ds, method="laplace", prior=sb.priors.Prior(np.zeros(3)))
+        fit(ds, method="laplace", prior=sb.Prior(np.zeros(3)))
     with pytest.raises(ConfigurationError, match="exact-linear"):
         fit(ds, method="exact-linear", likelihood="student_t")
     with pytest.raises(sb.DataError):

@@ -8,12 +8,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from pin_oracle import pin_fk, pin_jacobian_base, pin_joint_frames, pinocchio_model
 
 import stiffbayes as sb
-from stiffbayes import kinematics as kin
-from stiffbayes.transforms import log_so3, rot_axis, skew
-
-from pin_oracle import pin_fk, pin_jacobian_base, pin_joint_frames, pinocchio_model
+from stiffbayes.kinematics import chain as kin
+from stiffbayes.kinematics.transforms import log_so3, rot_axis, skew
 
 N_PIN = 1000
 

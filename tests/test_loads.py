@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 import stiffbayes as sb
-from stiffbayes.loads import (
+from stiffbayes.kinematics.robot import GRAVITY
+from stiffbayes.mechanics.loads import (
     THESIS_LOAD,
     ForcePull,
     HangingMass,
@@ -13,7 +14,6 @@ from stiffbayes.loads import (
     load_to_dict,
     wrench_base,
 )
-from stiffbayes.robot import GRAVITY
 
 
 @pytest.fixture(scope="module")

@@ -13,12 +13,19 @@ import pytest
 from scipy import stats
 
 import stiffbayes as sb
-from stiffbayes import data, loads, sensors
-from stiffbayes.backends.sim import SimulatedRobot
+from stiffbayes.data import table as data
 from stiffbayes.errors import ConfigurationError, DataError
-from stiffbayes.inference import _Config, _model_info
-from stiffbayes.model import bucket_size, design_from_dataset, design_from_rows, identified_joints, predict_mean
-from stiffbayes.priors import Prior, compliance_moments, default_prior, prior_from_meta
+from stiffbayes.hardware.sim import SimulatedRobot
+from stiffbayes.inference.fits import _Config, _model_info
+from stiffbayes.inference.model import (
+    bucket_size,
+    design_from_dataset,
+    design_from_rows,
+    identified_joints,
+    predict_mean,
+)
+from stiffbayes.inference.priors import Prior, compliance_moments, default_prior, prior_from_meta
+from stiffbayes.mechanics import loads, sensors
 
 K_TRUE = np.array([1.2e5, 0.8e5, 4.0e4, 1.5e4, 0.9e4, 1.1e4])
 
@@ -143,7 +150,7 @@ def test_unidentified_joints(robot, poses):
 def test_unknown_sensor_in_table_is_refused(robot, poses):
     tr = sensors.PointTracker((0.1, 0.0, 0.05), sigma=1e-6)
     ds = _dataset(robot, poses, {"tracker": tr}, loads.HangingMass(3.0))
-    from stiffbayes.model import design_from_arrays
+    from stiffbayes.inference.model import design_from_arrays
 
     with pytest.raises(DataError, match="sensor 'tracker'"):
         design_from_arrays(robot, {"other": tr}, ds.arrays(), default_prior(robot))
@@ -221,7 +228,7 @@ def test_prior_predictive_draws_the_linear_model(robot, poses):
     ds = _dataset(robot, poses, {"tracker": tr}, loads.HangingMass(3.0, (0.2, 0.1, 0.0)))
     prior = default_prior(robot)
     d = design_from_dataset(ds, prior)
-    from stiffbayes.model import stiffness_model
+    from stiffbayes.inference.model import stiffness_model
 
     pred = numpyro.infer.Predictive(stiffness_model, num_samples=200)(jax.random.PRNGKey(0), d, prior)
     assert pred["obs"].shape == (200, d.n_padded)
@@ -233,7 +240,7 @@ def test_prior_predictive_draws_the_linear_model(robot, poses):
 
 def test_compliance_space_prior_density():
     """space='compliance': log p(θ) = log N(e^-θ; m, v) - θ (the Jacobian of x = e^-θ)."""
-    from stiffbayes.model import _compliance_prior_logdensity
+    from stiffbayes.inference.model import _compliance_prior_logdensity
 
     p = Prior(np.log([1e4, 3e4]), [0.5, 1.0], space="compliance")
     m, sd = compliance_moments(p)

@@ -15,12 +15,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from pin_oracle import pin_jacobian_base, pinocchio_model
 
 import stiffbayes as sb
-from stiffbayes import _native
-from stiffbayes import kinematics as kin
-
-from pin_oracle import pin_jacobian_base, pinocchio_model
+from stiffbayes.kinematics import _native
+from stiffbayes.kinematics import chain as kin
 
 ROBOTS = ["ur5", "ur5e", "ur10", "irb1400", "panda"]
 

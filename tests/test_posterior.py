@@ -8,10 +8,11 @@ import numpy as np
 import pytest
 
 import stiffbayes as sb
-from stiffbayes import data, loads, sensors
+from stiffbayes.data import table as data
 from stiffbayes.errors import ConfigurationError, DataError
-from stiffbayes.inference import fit
-from stiffbayes.posterior import ConvergenceWarning, Posterior, hdi
+from stiffbayes.inference.fits import fit
+from stiffbayes.inference.posterior import ConvergenceWarning, Posterior, hdi
+from stiffbayes.mechanics import loads, sensors
 
 K_TRUE = np.array([1.2e5, 0.8e5, 4.0e4, 1.5e4, 0.9e4, 1.1e4])
 
@@ -167,7 +168,7 @@ def test_predict_deflection_is_the_posterior_predictive(fitted):
     inside = (pred.low <= truth) & (truth <= pred.high)
     assert inside.mean() > 0.8
     # the TCP deflection screw is J K^-1 J^T w (seed 000 eq. 69a)
-    from stiffbayes.elastostatics import compliance_cartesian
+    from stiffbayes.mechanics.elastostatics import compliance_cartesian
 
     c = np.asarray(compliance_cartesian(robot, q[0, 0], 1.0 / x.mean(0)))
     assert np.allclose(c @ w[0, 0], H[0, 0] @ (1.0 / (1.0 / x.mean(0))), rtol=1e-9)

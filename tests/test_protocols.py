@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 import stiffbayes as sb
-from stiffbayes import protocols
+from stiffbayes.design import protocols
 from stiffbayes.errors import ConfigurationError
-from stiffbayes.loads import THESIS_LOAD
-from stiffbayes.sensors import WirePotentiometer
+from stiffbayes.mechanics.loads import THESIS_LOAD
+from stiffbayes.mechanics.sensors import WirePotentiometer
 
 
 @pytest.fixture(scope="module")

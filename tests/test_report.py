@@ -1,4 +1,4 @@
-"""The HTML report (stiffbayes.report): self-contained, complete, and it renders.
+"""The HTML report (stiffbayes.campaign.report): self-contained, complete, and it renders.
 
 The rendering check opens the file in headless Chromium (no network: the file must
 carry everything) and asks the screenshot for the figures' colours.
@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 
 import stiffbayes  # noqa: F401
-from stiffbayes import campaign as C
-from stiffbayes.report import report_html, write_report
-from stiffbayes.rig import rig_from_dict
+from stiffbayes.campaign import loop as C
+from stiffbayes.campaign.report import report_html, write_report
+from stiffbayes.campaign.rig import rig_from_dict
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 SECTIONS = ("Stiffness per joint", "Posterior of each joint", "Interval half-width against the number of experiments",

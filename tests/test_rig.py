@@ -8,11 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from stiffbayes.campaign.rig import Rig, load_rig, rig_from_dict
 from stiffbayes.errors import ConfigurationError
-from stiffbayes.loads import ForcePull, HangingMass, load_to_dict, wrench_base
-from stiffbayes.rig import Rig, load_rig, rig_from_dict
-from stiffbayes.safety import Envelope, pose_ok
-from stiffbayes.sensors import PointTracker, sensor_to_dict
+from stiffbayes.hardware.safety import Envelope, pose_ok
+from stiffbayes.mechanics.loads import ForcePull, HangingMass, load_to_dict, wrench_base
+from stiffbayes.mechanics.sensors import PointTracker, sensor_to_dict
 
 RIG_PATH = Path(__file__).resolve().parents[1] / "examples" / "rig_sim.toml"
 TEXT = RIG_PATH.read_text()
@@ -40,7 +40,7 @@ def test_example_rig(rig):
     assert rig.hardware == {"robot": "sim"}
     # a horizontal pull gives joint 1 (vertical axis) a torque; a hanging mass never does
     q = rig.task.q
-    from stiffbayes.kinematics import jacobian_base
+    from stiffbayes.kinematics.chain import jacobian_base
 
     j = np.asarray(jacobian_base(rig.robot, q))
     assert abs((j.T @ np.asarray(wrench_base(rig.robot, masses[0], q)))[0]) < 1e-12

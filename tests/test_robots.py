@@ -8,15 +8,15 @@ import numpy as np
 import pytest
 
 import stiffbayes as sb
-from stiffbayes.robot import Robot
+from stiffbayes.kinematics.robot import Robot
 
-UR5_TOML = (resources.files("stiffbayes.robots") / "ur5.toml").read_text()
+UR5_TOML = (resources.files("stiffbayes.kinematics.robots") / "ur5.toml").read_text()
 
 
 # ----------------------------------------------------------------------------- library
 @pytest.mark.parametrize("name", sb.list_robots())
 def test_every_file_states_units_frames_zero_pose_and_source(name):
-    doc = tomllib.loads((resources.files("stiffbayes.robots") / f"{name}.toml").read_text())
+    doc = tomllib.loads((resources.files("stiffbayes.kinematics.robots") / f"{name}.toml").read_text())
     for key in ("length_unit", "angle_unit", "base_frame", "zero_pose", "source", "convention"):
         assert isinstance(doc.get(key), str) and doc[key], (name, key)
     r = sb.load_robot(name)
@@ -149,7 +149,7 @@ def _ur5_urdf(tmp_path, *, tool_xyz=(0.0, 0.0, 0.0)):
 
 def test_urdf_ur5_equals_dh_ur5(tmp_path):
     dh = sb.load_robot("ur5")
-    urdf = Robot.from_urdf(_ur5_urdf(tmp_path))
+    urdf = sb.robot_from_urdf(_ur5_urdf(tmp_path))
     assert urdf.n_joints == 6 and urdf.name == "ur5_from_dh"
     rng = np.random.default_rng(1)
     q = rng.uniform(-2 * np.pi, 2 * np.pi, (1000, 6))
@@ -177,7 +177,7 @@ def test_urdf_general_axes_fixed_joints_continuous_and_errors(tmp_path):
  <joint name="f2" type="fixed"><parent link="l2"/><child link="tip"/><origin xyz="0 0 0.1" rpy="0 0 1"/></joint>
 </robot>"""
     p = _write(tmp_path, text, "t.urdf")
-    r = sb.robot.Robot.from_urdf(p)
+    r = sb.robot_from_urdf(p)
     np.testing.assert_allclose(np.asarray(r.lower), [-1.0, -2 * np.pi])
     np.testing.assert_allclose(np.asarray(r.upper), [1.5, 2 * np.pi])
     # oracle: pinocchio on the same file (continuous joint: q = (cos, sin))
@@ -188,21 +188,21 @@ def test_urdf_general_axes_fixed_joints_continuous_and_errors(tmp_path):
         pin.framesForwardKinematics(model, data, np.array([qq[0], np.cos(qq[1]), np.sin(qq[1])]))
         np.testing.assert_allclose(np.asarray(sb.fk(r, qq)), data.oMf[fid].homogeneous, atol=1e-12)
     # tip_link selects the TCP
-    r_l1 = Robot.from_urdf(p, tip_link="l1b")
+    r_l1 = sb.robot_from_urdf(p, tip_link="l1b")
     assert r_l1.n_joints == 1
     with pytest.raises(sb.RobotDefinitionError, match=r"tip_link 'nope' is not a link"):
-        Robot.from_urdf(p, tip_link="nope")
+        sb.robot_from_urdf(p, tip_link="nope")
     # prismatic joint refused
     prism = text.replace('type="continuous"', 'type="prismatic"').replace(
         '<axis xyz="1 0 0"/></joint>', '<axis xyz="1 0 0"/><limit lower="0" upper="1" effort="1" velocity="1"/></joint>')
     with pytest.raises(sb.RobotDefinitionError, match=r"joint 'j2' is JointModelP.*only revolute"):
-        Robot.from_urdf(_write(tmp_path, prism, "p.urdf"))
+        sb.robot_from_urdf(_write(tmp_path, prism, "p.urdf"))
     # branched model needs tip_link
     branched = text.replace("</robot>", '<link name="x"/><joint name="j3" type="revolute"><parent link="l1"/>'
                             '<child link="x"/><axis xyz="0 0 1"/><limit lower="-1" upper="1" effort="1" velocity="1"/></joint></robot>')
     with pytest.raises(sb.RobotDefinitionError, match="2 chain ends; pass tip_link"):
-        Robot.from_urdf(_write(tmp_path, branched, "b.urdf"))
+        sb.robot_from_urdf(_write(tmp_path, branched, "b.urdf"))
     with pytest.raises(sb.RobotDefinitionError, match=r"m\.urdf: not a valid URDF"):
-        Robot.from_urdf(_write(tmp_path, "<robot name='x'><link ", "m.urdf"))
+        sb.robot_from_urdf(_write(tmp_path, "<robot name='x'><link ", "m.urdf"))
     with pytest.raises(sb.RobotDefinitionError, match="URDF file not found"):
-        Robot.from_urdf(tmp_path / "absent.urdf")
+        sb.robot_from_urdf(tmp_path / "absent.urdf")

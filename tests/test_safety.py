@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 
 import stiffbayes as sb
-from stiffbayes import safety
 from stiffbayes.errors import ConfigurationError, SafetyError
+from stiffbayes.hardware import safety
 
 TOOL = 0.1  # m, a short cantilever on the flange
 
@@ -409,7 +409,7 @@ def test_fuzz_10k_targets_never_reach_the_backend_unsafe(robot, env):
 
 # ----------------------------------------------------------------- wire potentiometer range
 def _wire_env(env, anchor, offset, lo, hi):
-    from stiffbayes.sensors import PointTracker, WirePotentiometer
+    from stiffbayes.mechanics.sensors import PointTracker, WirePotentiometer
 
     wire = WirePotentiometer(anchor, offset, 1e-5, range_m=(lo, hi))
     return env.with_wire_ranges({"wire": wire, "other": PointTracker((0.0, 0.0, 0.0), 1e-5)})
@@ -421,7 +421,7 @@ def _wire_distance(robot, q, anchor, offset):
 
 
 def test_wire_range_in_pose_ok_and_check_motion(robot, env):
-    from stiffbayes.sensors import PointTracker, WirePotentiometer
+    from stiffbayes.mechanics.sensors import PointTracker, WirePotentiometer
 
     offset = np.array([0.0, 0.05, 0.1])
     # joint 1 sweeps the attachment point on a circle about the base axis; with the anchor

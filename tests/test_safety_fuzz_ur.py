@@ -3,7 +3,7 @@
 The real ur_rtde client talks to the fake UR controller (its motions played 100 times
 faster than real time). The proof is the controller's own command log: every moveJ
 that reached it is re-checked here independently, with plain numpy on
-``stiffbayes.joint_frames`` / ``fk`` (not with stiffbayes.safety): joint limits with
+``stiffbayes.joint_frames`` / ``fk`` (not with stiffbayes.hardware.safety): joint limits with
 the margin, speed and acceleration caps, σ_min of the normalised Jacobian at the
 target (J built from the joint frames: columns z_i × (p_tcp − p_i); z_i), and every
 moving joint-frame origin and the TCP above the table and the TCP inside the
@@ -30,9 +30,9 @@ import numpy as np
 import pytest
 
 import stiffbayes
-from stiffbayes.backends.ur import URRobot
 from stiffbayes.errors import SafetyError
-from stiffbayes.safety import SafeRobot, default_envelope
+from stiffbayes.hardware.safety import SafeRobot, default_envelope
+from stiffbayes.hardware.ur import URRobot
 from stiffbayes.testing.fake_ur import FakeURController
 
 N_TARGETS = 10_000

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from stiffbayes.priors import default_prior
+from stiffbayes.inference.priors import default_prior
 
 _PATH = Path(__file__).resolve().parents[1] / "experiments" / "sbc.py"
 _spec = importlib.util.spec_from_file_location("sbc_experiment", _PATH)

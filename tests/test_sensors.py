@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 import stiffbayes as sb
-from stiffbayes.elastostatics import deflection_linear
-from stiffbayes.loads import THESIS_LOAD, ForcePull, HangingMass, wrench_base
-from stiffbayes.sensors import (
+from stiffbayes.mechanics.elastostatics import deflection_linear
+from stiffbayes.mechanics.loads import THESIS_LOAD, ForcePull, HangingMass, wrench_base
+from stiffbayes.mechanics.sensors import (
     DialGauge,
     JointEncoders,
     PointTracker,

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 import serial
 
-from stiffbayes.backends.serial_sensor import Calibration, LineProtocol, SerialSensor, robust_mean
 from stiffbayes.errors import ConfigurationError, HardwareError, StiffbayesError
+from stiffbayes.hardware.serial_sensor import Calibration, LineProtocol, SerialSensor, robust_mean
 from stiffbayes.testing.fake_serial import FakeSerialDevice
 
 L, VS = 0.5, 5.0  # wire length [m], supply [V]

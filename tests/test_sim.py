@@ -4,10 +4,17 @@ import numpy as np
 import pytest
 
 import stiffbayes as sb
-from stiffbayes.backends.sim import SimulatedRobot, SimulatedSensor
-from stiffbayes.elastostatics import deflection_exact, deflection_linear
-from stiffbayes.loads import THESIS_LOAD, ForcePull, HangingMass, wrench_base
-from stiffbayes.sensors import JointEncoders, PointTracker, PoseTracker, WirePotentiometer, design_matrix, differential
+from stiffbayes.hardware.sim import SimulatedRobot, SimulatedSensor
+from stiffbayes.mechanics.elastostatics import deflection_exact, deflection_linear
+from stiffbayes.mechanics.loads import THESIS_LOAD, ForcePull, HangingMass, wrench_base
+from stiffbayes.mechanics.sensors import (
+    JointEncoders,
+    PointTracker,
+    PoseTracker,
+    WirePotentiometer,
+    design_matrix,
+    differential,
+)
 
 K = np.array([1.0e5, 1.0e5, 5.0e4, 1.0e4, 1.0e4, 1.0e4])
 Q = np.array([0.3, -1.2, 1.5, -0.5, 1.2, 0.4])

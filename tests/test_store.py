@@ -9,12 +9,12 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from stiffbayes import data as sb_data
+from stiffbayes.campaign.store import CampaignStore, StoreError, export_table, integrity_check
+from stiffbayes.data import table as sb_data
 from stiffbayes.errors import StiffbayesError
-from stiffbayes.loads import ForcePull, HangingMass, wrench_base
-from stiffbayes.robots import load_robot
-from stiffbayes.sensors import PointTracker, WirePotentiometer, sensor_to_dict
-from stiffbayes.store import CampaignStore, StoreError, export_table, integrity_check
+from stiffbayes.kinematics.robots import load_robot
+from stiffbayes.mechanics.loads import ForcePull, HangingMass, wrench_base
+from stiffbayes.mechanics.sensors import PointTracker, WirePotentiometer, sensor_to_dict
 
 SENSORS = {
     "tracker": PointTracker((0.1, 0.0, 0.05), 2e-5),
@@ -162,7 +162,7 @@ def test_refusals_fits_and_status(tmp_path):
 _WRITER = """
 import sys
 import numpy as np
-from stiffbayes.store import CampaignStore
+from stiffbayes.campaign.store import CampaignStore
 store = CampaignStore(sys.argv[1])
 store.create_campaign("ur5", {"tracker": {"type": "point_tracker", "offset": [0.1, 0.0, 0.05], "sigma": 2e-5}})
 rng = np.random.default_rng(0)
@@ -256,7 +256,7 @@ def test_errors_name_the_path(tmp_path):
 # ---------------------------------------------------------------- session lock
 _HOLD = """
 import sys, time
-from stiffbayes.store import session_lock
+from stiffbayes.campaign.store import session_lock
 with session_lock(sys.argv[1]):
     print("held", flush=True)
     time.sleep(600)
@@ -277,7 +277,7 @@ def _other_process_refused(store_path) -> bool:
     import subprocess
     import sys
 
-    code = ("import sys\nfrom stiffbayes.store import session_lock, StoreError\n"
+    code = ("import sys\nfrom stiffbayes.campaign.store import session_lock, StoreError\n"
             "try:\n    with session_lock(sys.argv[1]): pass\nexcept StoreError as e:\n    print(e); sys.exit(3)\n")
     out = subprocess.run([sys.executable, "-c", code, str(store_path)], capture_output=True, text=True, timeout=120)
     return out.returncode == 3 and "another campaign session" in out.stdout
@@ -286,7 +286,7 @@ def _other_process_refused(store_path) -> bool:
 def test_session_lock_one_process_at_a_time_released_by_death(tmp_path):
     import signal
 
-    from stiffbayes.store import lock_path, session_lock
+    from stiffbayes.campaign.store import lock_path, session_lock
 
     path = tmp_path / "c.db"
     proc = _holder(path)

@@ -17,8 +17,8 @@ import pytest
 
 import stiffbayes
 from stiffbayes import ConfigurationError, HardwareError, SafetyError
-from stiffbayes.backends.ur import URRobot, matrix_to_ur_pose, movej_duration, ur_pose_to_matrix
-from stiffbayes.loads import HangingMass
+from stiffbayes.hardware.ur import URRobot, matrix_to_ur_pose, movej_duration, ur_pose_to_matrix
+from stiffbayes.mechanics.loads import HangingMass
 from stiffbayes.testing.fake_ur import HOME_Q, FakeURController
 
 WRENCH = [0.4, -0.3, -18.68, 0.05, 0.2, -0.01]

@@ -15,7 +15,7 @@ import tomllib
 from pathlib import Path
 from typing import Callable, Mapping
 
-from .errors import ConfigurationError, StiffbayesError
+from stiffbayes.errors import ConfigurationError, StiffbayesError
 
 __all__ = ["atomic_write", "atomic_write_many", "atomic_write_bytes", "atomic_write_text"]
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import jax
 import numpy as np
 
-from .errors import ConfigurationError
+from stiffbayes.errors import ConfigurationError
 
 __all__ = ["as_finite_array", "check_last_dim", "is_traced", "vector3"]
 

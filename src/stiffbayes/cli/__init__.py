@@ -12,7 +12,7 @@ import sys
 
 import typer
 
-from ..errors import StiffbayesError
+from stiffbayes.errors import StiffbayesError
 
 __all__ = ["app", "main"]
 

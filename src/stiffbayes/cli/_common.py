@@ -8,7 +8,7 @@ import math
 import numpy as np
 from typer.core import TyperCommand
 
-from ..errors import ConfigurationError
+from stiffbayes.errors import ConfigurationError
 
 __all__ = ["OneLineCommand", "parse_vector", "print_json", "to_jsonable"]
 

@@ -17,7 +17,7 @@ from typing import Optional
 
 import typer
 
-from ..errors import ConfigurationError
+from stiffbayes.errors import ConfigurationError
 
 __all__ = ["register", "print_summary"]
 
@@ -67,8 +67,9 @@ def run_cmd(
     report: Optional[Path] = typer.Option(None, "--report", help="also write the HTML report here"),
 ) -> None:
     """Run a new campaign from a config file into its store."""
-    from ..campaign import as_campaign_config
-    from ..hardware import dry_run as _dry_run, run_campaign
+    from stiffbayes.campaign.hardware_session import dry_run as _dry_run
+    from stiffbayes.campaign.hardware_session import run_campaign
+    from stiffbayes.campaign.loop import as_campaign_config
 
     cfg = as_campaign_config(config)
     if dry_run:
@@ -83,7 +84,7 @@ def run_cmd(
                           armed=armed, progress=progress, out=_echo_err)
     _finish(result, cfg.settings.prob)
     if report is not None:
-        from ..report import write_report
+        from stiffbayes.campaign.report import write_report
 
         typer.echo(f"report: {write_report(result, report)}")
 
@@ -97,15 +98,15 @@ def resume_cmd(
     report: Optional[Path] = typer.Option(None, "--report", help="also write the HTML report here"),
 ) -> None:
     """Resume a killed or stopped campaign from its store (no completed reading is lost)."""
-    from ..hardware import resume_campaign
-    from ..store import StoreError
+    from stiffbayes.campaign.hardware_session import resume_campaign
+    from stiffbayes.campaign.store import StoreError
 
     if not store.is_file():
         raise StoreError(f"{store}: store file not found")
     result = resume_campaign(store, armed=armed, progress=progress, out=_echo_err, max_experiments=max_experiments)
     _finish(result, 0.95)
     if report is not None:
-        from ..report import write_report
+        from stiffbayes.campaign.report import write_report
 
         typer.echo(f"report: {write_report(result, report)}")
 
@@ -116,7 +117,7 @@ def export_cmd(
     out: Path = typer.Option(..., "--out", help="table to write (.csv or .parquet); the sidecar .toml goes beside it"),
 ) -> None:
     """Export the measurement table (DESIGN §7) of a store, with its sidecar."""
-    from ..store import export_table
+    from stiffbayes.campaign.store import export_table
 
     table, side = export_table(store, out)
     typer.echo(f"wrote {table} and {side}")
@@ -130,7 +131,7 @@ def report_cmd(
     title: Optional[str] = typer.Option(None, "--title", help="report title"),
 ) -> None:
     """Write the self-contained HTML report of a posterior or a campaign store."""
-    from ..report import write_report
+    from stiffbayes.campaign.report import write_report
 
     typer.echo(f"wrote {write_report(source, out, store=store, prob=prob, title=title)}")
 
@@ -142,8 +143,8 @@ def demo_cmd(
     progress: bool = typer.Option(True, "--progress/--no-progress", help="show the progress bar"),
 ) -> None:
     """Adaptive campaign on a simulated UR5 with a laser tracker until ±10 % (or 40 experiments)."""
-    from ..campaign import DEMO_DESCRIPTION, demo_config, run_campaign
-    from ..report import write_report
+    from stiffbayes.campaign.loop import DEMO_DESCRIPTION, demo_config, run_campaign
+    from stiffbayes.campaign.report import write_report
 
     t0 = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)

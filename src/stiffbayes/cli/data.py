@@ -1,10 +1,10 @@
 """CLI commands of the data area: ``stiffbayes simulate``.
 
 ``stiffbayes simulate ROBOT --stiffness k1,...,kn [options] --out data.csv`` runs a
-simulated campaign on :class:`stiffbayes.backends.sim.SimulatedRobot` (the exact
+simulated campaign on :class:`stiffbayes.hardware.sim.SimulatedRobot` (the exact
 elastostatic model with the links' weight, seeded sensor noise) and writes the
 measurement table ``data.csv`` (or ``.parquet``) and its sidecar ``data.toml``
-atomically (:func:`stiffbayes.data.write_table`).
+atomically (:func:`stiffbayes.data.table.write_table`).
 
 Load syntax (``--load``, repeatable; every pose is measured under every load)::
 
@@ -28,8 +28,8 @@ from typing import List, Optional
 import numpy as np
 import typer
 
-from ..errors import ConfigurationError
-from ._common import OneLineCommand, parse_vector
+from stiffbayes.cli._common import OneLineCommand, parse_vector
+from stiffbayes.errors import ConfigurationError
 
 __all__ = ["register", "parse_load", "SENSOR_CHOICES"]
 
@@ -39,7 +39,7 @@ _SENSOR_NAMES = {"point": "tracker", "pose": "pose", "wire": "wire", "dial": "di
 
 def parse_load(spec: str):
     """Parse one ``--load`` value (module docstring) into a load case."""
-    from ..loads import THESIS_LOAD, ForcePull, HangingMass
+    from stiffbayes.mechanics.loads import THESIS_LOAD, ForcePull, HangingMass
 
     text = spec.strip()
     if text == "thesis":
@@ -81,7 +81,7 @@ def _number(text: str, name: str, *, positive=False, integer=False):
 
 
 def _sensor(kind, robot, sigma, offset, anchor, axis, design_sensor):
-    from .. import sensors as s
+    from stiffbayes.mechanics import sensors as s
 
     off = np.zeros(3) if offset is None else parse_vector(offset, "--offset", n=3)
     if kind == "point":
@@ -121,13 +121,13 @@ def simulate(
     out: str = typer.Option("data.csv", "--out", help="Output table (.csv or .parquet); the sidecar .toml goes beside it."),
 ) -> None:
     """Simulate a stiffness campaign and write data.csv + data.toml (atomically)."""
-    from ..backends.sim import SimulatedRobot
-    from ..data import make_dataset, write_table
-    from ..loads import wrench_base
-    from ..protocols import random_design, thesis_design
-    from ..robots import load_robot
-    from ..safety import default_envelope
-    from ..sensors import differential
+    from stiffbayes.data.table import make_dataset, write_table
+    from stiffbayes.design.protocols import random_design, thesis_design
+    from stiffbayes.hardware.safety import default_envelope
+    from stiffbayes.hardware.sim import SimulatedRobot
+    from stiffbayes.kinematics.robots import load_robot
+    from stiffbayes.mechanics.loads import wrench_base
+    from stiffbayes.mechanics.sensors import differential
 
     rob = load_robot(robot)
     k = parse_vector(stiffness, "--stiffness", n=rob.n_joints)

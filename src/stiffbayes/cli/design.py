@@ -2,8 +2,8 @@
 
 ``stiffbayes design post.nc --rig rig.toml [--n-candidates N] [--criterion A|D|eig|worst|task]
 [--seed S] [--n-draws S] [--no-refine] [--json]`` reads a posterior (netCDF written by
-:meth:`stiffbayes.posterior.Posterior.to_netcdf`) and a rig (:func:`stiffbayes.rig.load_rig`),
-and prints the next experiment :func:`stiffbayes.design.next_experiment` proposes: the
+:meth:`stiffbayes.inference.posterior.Posterior.to_netcdf`) and a rig (:func:`stiffbayes.campaign.rig.load_rig`),
+and prints the next experiment :func:`stiffbayes.design.proposals.next_experiment` proposes: the
 pose (rad and deg), the load, the score and why. Bad input ends in one line on stderr
 and exit status 2.
 """
@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 import typer
 
-from ..errors import ConfigurationError
-from ._common import OneLineCommand, print_json
+from stiffbayes.cli._common import OneLineCommand, print_json
+from stiffbayes.errors import ConfigurationError
 
 __all__ = ["register", "design_command"]
 
@@ -44,9 +44,9 @@ def design_command(
     as_json: bool = typer.Option(False, "--json", help="Print the proposal as JSON."),
 ) -> None:
     """Propose the next experiment (pose and load) from a posterior and a rig."""
-    from ..design import next_experiment
-    from ..posterior import Posterior
-    from ..rig import load_rig
+    from stiffbayes.campaign.rig import load_rig
+    from stiffbayes.design.proposals import next_experiment
+    from stiffbayes.inference.posterior import Posterior
 
     if criterion not in CRITERION_CHOICES:
         raise ConfigurationError(f"option --criterion: must be one of {', '.join(CRITERION_CHOICES)}, got {criterion!r}")

@@ -3,9 +3,9 @@
 ``stiffbayes fit DATA [--meta data.toml] --method nuts|emcee|laplace|exact-linear|dumas|developed
 --out post.nc --seed S [--json] [--prob P]`` fits a measurement table (CSV/Parquet with
 its sidecar) and writes the result atomically (temporary file + ``os.replace``):
-a posterior netCDF (:meth:`stiffbayes.posterior.Posterior.to_netcdf`) for the Bayesian
+a posterior netCDF (:meth:`stiffbayes.inference.posterior.Posterior.to_netcdf`) for the Bayesian
 methods, a small netCDF of the estimate and its covariance for the thesis's classical
-methods (:func:`stiffbayes.classical.fit_classical`). ``stiffbayes summary post.nc
+methods (:func:`stiffbayes.inference.classical.fit_classical`). ``stiffbayes summary post.nc
 [--prob P] [--json]`` prints the summary of such a file.
 
 The JSON (both commands)::
@@ -36,9 +36,9 @@ from typing import Optional
 import numpy as np
 import typer
 
-from .._io import atomic_write
-from ..errors import ConfigurationError, DataError
-from ._common import OneLineCommand, print_json, to_jsonable
+from stiffbayes._io import atomic_write
+from stiffbayes.cli._common import OneLineCommand, print_json, to_jsonable
+from stiffbayes.errors import ConfigurationError, DataError
 
 __all__ = ["register", "fit_command", "summary_command", "classical_to_dict", "BAYES_METHODS", "CLASSICAL_METHODS"]
 
@@ -104,7 +104,7 @@ def _classical_joints(k, k_sd, x, x_var, identified, prob):
 
 
 def classical_to_dict(result, prob: float = 0.95, sensors=None) -> dict:
-    """The CLI JSON of a :class:`stiffbayes.classical.ClassicalResult` (module docstring)."""
+    """The CLI JSON of a :class:`stiffbayes.inference.classical.ClassicalResult` (module docstring)."""
     x = np.asarray(result.compliance, dtype=np.float64)
     cov = np.asarray(result.compliance_cov, dtype=np.float64)
     joints = _classical_joints(np.asarray(result.stiffness), np.asarray(result.stiffness_sd), x, np.diag(cov), np.asarray(result.identified), prob)
@@ -139,7 +139,7 @@ def _classical_dataset(result, sensors):
         },
         coords={"joint": np.arange(1, n + 1), "joint_": np.arange(1, n + 1)},
     )
-    from ..sensors import sensor_to_dict
+    from stiffbayes.mechanics.sensors import sensor_to_dict
 
     ds.attrs.update(
         {
@@ -168,7 +168,7 @@ class _ClassicalFile:
         self.notes = tuple(json.loads(ds.attrs.get("notes", "[]")))
         self.sigma_source = str(ds.attrs.get("sigma_source", "none"))
         self.dof = int(ds.attrs.get("dof", 0))
-        from ..sensors import sensor_from_dict
+        from stiffbayes.mechanics.sensors import sensor_from_dict
 
         self.sensors = {k: sensor_from_dict(d) for k, d in json.loads(ds.attrs.get("sensors", "{}")).items()}
 
@@ -182,7 +182,7 @@ def _read_any(path: Path):
     """A Posterior or a _ClassicalFile from a file written by ``fit``."""
     import xarray as xr
 
-    from ..posterior import Posterior
+    from stiffbayes.inference.posterior import Posterior
 
     if not path.exists():
         raise DataError(f"{path}: file not found")
@@ -225,7 +225,7 @@ def _print_table(doc: dict) -> None:
 
 
 def _doc_of(obj, prob: float) -> dict:
-    from ..posterior import Posterior
+    from stiffbayes.inference.posterior import Posterior
 
     if isinstance(obj, Posterior):
         return obj.to_dict(prob)
@@ -250,7 +250,7 @@ def fit_command(
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show sampler progress on stderr."),
 ) -> None:
     """Fit a measurement table; write the posterior (or estimate) atomically with --out."""
-    from ..data import read_meta, read_table
+    from stiffbayes.data.table import read_meta, read_table
 
     p = _prob(prob)
     s = _int(seed, "--seed", 0)
@@ -268,7 +268,7 @@ def fit_command(
     meta_obj = read_meta(Path(meta)) if meta else None
     dataset = read_table(Path(data), meta=meta_obj)
     if method in CLASSICAL_METHODS:
-        from ..classical import fit_classical
+        from stiffbayes.inference.classical import fit_classical
 
         result = fit_classical(dataset, method)
         doc = classical_to_dict(result, p, dataset.meta.sensors)
@@ -276,7 +276,7 @@ def fit_command(
             ds = _classical_dataset(result, dataset.meta.sensors)
             _write_atomic(out_path, lambda tmp: ds.to_netcdf(tmp, engine="h5netcdf"))
     else:
-        from ..inference import fit
+        from stiffbayes.inference.fits import fit
 
         post = fit(
             dataset,

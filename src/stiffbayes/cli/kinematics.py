@@ -14,9 +14,9 @@ from typing import Optional
 import numpy as np
 import typer
 
-from ..errors import ConfigurationError
-from ..robots import list_robots, load_robot
-from ._common import parse_vector, print_json, to_jsonable
+from stiffbayes.cli._common import parse_vector, print_json, to_jsonable
+from stiffbayes.errors import ConfigurationError
+from stiffbayes.kinematics.robots import list_robots, load_robot
 
 __all__ = ["register", "resolve_robot"]
 
@@ -24,9 +24,9 @@ __all__ = ["register", "resolve_robot"]
 def resolve_robot(ref: str, *, tool_length: float = 0.0):
     """A Robot from a built-in name, a robot TOML path or a URDF path."""
     if ref.lower().endswith(".urdf"):
-        from ..robot import Robot
+        from stiffbayes.kinematics.urdf import robot_from_urdf
 
-        robot = Robot.from_urdf(ref)
+        robot = robot_from_urdf(ref)
         if tool_length:
             extra = np.eye(4)
             extra[2, 3] = tool_length
@@ -60,7 +60,7 @@ def fk_cmd(
     tool_length: float = typer.Option(0.0, "--tool-length", help="extra tool length along TCP z [m]"),
 ) -> None:
     """TCP pose in the base frame (4x4, m) at the joint values --q."""
-    from ..kinematics import fk
+    from stiffbayes.kinematics.chain import fk
 
     r = resolve_robot(robot, tool_length=tool_length)
     qq = _q(r, q, deg)
@@ -81,7 +81,7 @@ def jacobian_cmd(
     tool_length: float = typer.Option(0.0, "--tool-length", help="extra tool length along TCP z [m]"),
 ) -> None:
     """Geometric Jacobian of the TCP (6 x n): linear rows v (m/rad) over angular rows w."""
-    from ..kinematics import jacobian_base, jacobian_tool, manipulability, singular_values
+    from stiffbayes.kinematics.chain import jacobian_base, jacobian_tool, manipulability, singular_values
 
     if frame not in ("base", "tool"):
         raise ConfigurationError(f"option --frame: must be 'base' or 'tool', got {frame!r}")
@@ -109,7 +109,12 @@ def dexterity_cmd(
     length: Optional[float] = typer.Option(None, "--length", help="normalising length L [m] (default: the reach)"),
 ) -> None:
     """Inverse-condition-number map of the normalised Jacobian over two joints (seed 000 §5.2.1)."""
-    from ..dexterity import atomic_write_bytes, dexterity_map, high_dexterity_zones, plot_dexterity_map
+    from stiffbayes.kinematics.dexterity import (
+        atomic_write_bytes,
+        dexterity_map,
+        high_dexterity_zones,
+        plot_dexterity_map,
+    )
 
     if out is None:
         raise ConfigurationError("option --out: required (PNG file to write)")

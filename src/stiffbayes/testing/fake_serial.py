@@ -49,7 +49,7 @@ class PoseWire:
 
     with (R, p) the TCP pose returned by ``pose_fn()`` (4x4, base frame), ``s_tool``
     the wire's attachment point in the tool frame and ``a_base`` the anchor (the
-    reading model of :class:`stiffbayes.sensors.WirePotentiometer`).
+    reading model of :class:`stiffbayes.mechanics.sensors.WirePotentiometer`).
 
     Parameters
     ----------

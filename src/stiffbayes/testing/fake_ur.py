@@ -53,10 +53,10 @@ a constant wrench, zero by default). Any object with ``move_joints(q)``,
 the TCP, base frame) can be plugged in through a picklable spec (a
 ``"module:callable"`` string or a picklable callable, called in the controller
 process with ``plant_kwargs``), e.g. :class:`SimPlant` around
-``stiffbayes.backends.sim.SimulatedRobot`` (``plant="stiffbayes.testing.fake_ur:SimPlant"``).
+``stiffbayes.hardware.sim.SimulatedRobot`` (``plant="stiffbayes.testing.fake_ur:SimPlant"``).
 Poses are streamed in UR's format [x, y, z, rx, ry, rz] (rotation vector).
 :class:`PlantForceRig` is a declared automatic force rig for
-:mod:`stiffbayes.hardware` tests: it hangs loads on such a plant through the control
+:mod:`stiffbayes.campaign.hardware_session` tests: it hangs loads on such a plant through the control
 port (:func:`control_request`); :meth:`FakeURController.tcp_pose` returns the
 streamed TCP pose as a 4x4 transform (e.g. for a simulated wire potentiometer,
 :class:`stiffbayes.testing.fake_serial.PoseWire`).
@@ -96,7 +96,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import rtde_protocol as rp
+from stiffbayes.hardware import rtde as rp
 
 __all__ = [
     "FakeURController",
@@ -193,7 +193,7 @@ class FkPlant:
 
 
 class SimPlant:
-    """:class:`stiffbayes.backends.sim.SimulatedRobot` as the plant (spec ``"stiffbayes.testing.fake_ur:SimPlant"``).
+    """:class:`stiffbayes.hardware.sim.SimulatedRobot` as the plant (spec ``"stiffbayes.testing.fake_ur:SimPlant"``).
 
     Parameters
     ----------
@@ -203,13 +203,13 @@ class SimPlant:
 
     The TCP pose streamed is the deflected one; loads are applied from the control
     port with ``plant_call("apply_load", {"type": "hanging_mass", "mass": m,
-    "offset": [...]})`` (a table of :func:`stiffbayes.loads.load_from_dict`) and
+    "offset": [...]})`` (a table of :func:`stiffbayes.mechanics.loads.load_from_dict`) and
     ``plant_call("remove_load")``.
     """
 
     def __init__(self, robot="ur5", k_true=None, *, tool_length: float = 0.0, **sim_kwargs):
         import stiffbayes
-        from stiffbayes.backends.sim import SimulatedRobot
+        from stiffbayes.hardware.sim import SimulatedRobot
 
         rob = stiffbayes.load_robot(robot, tool_length=tool_length)
         k = np.asarray(rob.nominal_stiffness if k_true is None else k_true, dtype=np.float64)
@@ -225,7 +225,7 @@ class SimPlant:
         return self.sim.tcp_wrench()
 
     def apply_load(self, load: dict):
-        from stiffbayes.loads import load_from_dict
+        from stiffbayes.mechanics.loads import load_from_dict
 
         self.sim.apply_load(load_from_dict(dict(load)))
 
@@ -258,7 +258,7 @@ def make_plant(spec=None, kwargs=None):
 
 # ---------------------------------------------------------------------- motions
 def _rotvec(r: np.ndarray) -> np.ndarray:
-    from stiffbayes.backends.ur import matrix_to_ur_pose
+    from stiffbayes.hardware.ur import matrix_to_ur_pose
 
     t = np.eye(4)
     t[:3, :3] = r
@@ -582,7 +582,7 @@ class _Controller:
                 self.log.write("plant_error", error=repr(exc), traceback=traceback.format_exc())
                 self.plant_error_logged = True
             return
-        from stiffbayes.backends.ur import matrix_to_ur_pose
+        from stiffbayes.hardware.ur import matrix_to_ur_pose
 
         vec = matrix_to_ur_pose(pose)
         if self._prev_pose is not None and self.motion is not None and self.now > self.plant_t:
@@ -1688,7 +1688,7 @@ class FakeURController:
 
     def tcp_pose(self) -> np.ndarray:
         """The TCP pose the controller streams now (the plant's, base frame), as a 4x4 transform."""
-        from stiffbayes.backends.ur import ur_pose_to_matrix
+        from stiffbayes.hardware.ur import ur_pose_to_matrix
 
         return ur_pose_to_matrix(self.state()["tcp_pose"])
 
@@ -1725,7 +1725,7 @@ class PlantForceRig:
     ``[hardware.force_rig] driver = "stiffbayes.testing.fake_ur:PlantForceRig"`` with
     ``host`` (the fake's address) and optionally ``control_port``; the plant must
     have ``apply_load(table)`` / ``remove_load()`` (:class:`SimPlant`). ``apply(load)``
-    takes a load object of :mod:`stiffbayes.loads` (or its table) and hangs it on the
+    takes a load object of :mod:`stiffbayes.mechanics.loads` (or its table) and hangs it on the
     simulated arm; ``remove()`` takes it off. Errors are
     :class:`~stiffbayes.errors.HardwareError` (what a real rig driver would raise).
     """
@@ -1743,7 +1743,7 @@ class PlantForceRig:
             raise HardwareError(f"force rig (fake UR plant at {self.host}): {method} failed: {exc}") from None
 
     def apply(self, load) -> None:
-        from stiffbayes.loads import load_to_dict
+        from stiffbayes.mechanics.loads import load_to_dict
 
         self._call("apply_load", load if isinstance(load, dict) else load_to_dict(load))
 

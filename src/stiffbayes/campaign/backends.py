@@ -1,0 +1,157 @@
+"""The backends a rig's ``[hardware]`` table names, built for a campaign (DESIGN §10).
+
+``robot = "sim"``: the simulated rig (the hidden truth of ``[simulation]``);
+``robot = "ur"``: a UR arm through ur_rtde behind the :class:`~stiffbayes.hardware.guard.GuardedRobot`,
+its serial sensors and its load handler (:func:`build_backends`). Other kinds plug in
+with :func:`register_hardware`.
+"""
+
+from __future__ import annotations
+
+import sys
+from typing import Callable
+
+import numpy as np
+
+from stiffbayes.campaign.config import CampaignConfig, as_campaign_config
+from stiffbayes.campaign.routes import home_pose
+from stiffbayes.errors import ConfigurationError
+from stiffbayes.hardware.bundle import AutomaticLoadHandler, Backends
+from stiffbayes.hardware.config import HardwareConfig
+from stiffbayes.hardware.drivers import _resolve
+from stiffbayes.hardware.guard import ExperimentSensor, GuardedRobot
+from stiffbayes.hardware.prompts import ForceRigLoadHandler, PromptLoadHandler
+
+__all__ = ["build_backends", "make_backends", "register_hardware"]
+
+#: hardware kinds (``[hardware] robot = ...``) -> factory(config, home) -> Backends
+_HARDWARE: dict[str, Callable] = {}
+
+
+def register_hardware(kind: str, factory: Callable) -> None:
+    """Register the backend factory of a ``[hardware] robot = kind`` rig.
+
+    ``factory(config: CampaignConfig, home: np.ndarray) -> Backends``; the real-rig
+    integration (``"ur"``: URRobot + a serial sensor + OperatorLoadHandler) plugs in here.
+    """
+    _HARDWARE[str(kind)] = factory
+
+
+def _simulated_backends(config: CampaignConfig, home: np.ndarray) -> Backends:
+    from stiffbayes.hardware.sim import SimulatedRobot, SimulatedSensor
+
+    rig, sim = config.rig, config.simulation
+    if not sim or "k_true" not in sim:
+        raise ConfigurationError(f"{config.source}: a simulated rig needs a [simulation] table (k_true or truth_seed)")
+    k = np.asarray(sim["k_true"], dtype=np.float64)
+    seed = int(sim.get("seed", 0))
+    robot = SimulatedRobot(rig.robot, k, seed=seed, gravity=bool(sim.get("gravity", True)), q_noise=float(sim.get("q_noise", 0.0)), q_start=home)
+
+    def sensors(experiment: int) -> dict:
+        # one seeded noise stream per (experiment, sensor): a resumed campaign draws the same noise
+        return {nm: SimulatedSensor(robot, s, seed=np.random.SeedSequence([seed, int(experiment), i, 0x5E45]))
+                for i, (nm, s) in enumerate(rig.sensors.items())}
+
+    return Backends(robot=robot, sensors=sensors, load_handler=AutomaticLoadHandler(), is_real=False, truth=k, close=robot.close)
+
+
+register_hardware("sim", _simulated_backends)
+
+
+def make_backends(config: CampaignConfig, home) -> Backends:
+    """The backends named by the rig's ``[hardware] robot`` (see :func:`register_hardware`)."""
+
+    kind = config.rig.hardware.get("robot", "sim")
+    if kind not in _HARDWARE:
+        raise ConfigurationError(
+            f"{config.rig.source}: [hardware] robot = {kind!r}: no campaign backend is registered for it yet "
+            f"(known: {', '.join(sorted(_HARDWARE))}; stiffbayes.campaign.backends.register_hardware)"
+        )
+    return _HARDWARE[kind](config, np.asarray(home, dtype=np.float64))
+
+
+
+def build_backends(config, home=None, *, armed: bool = True, confirmed: bool = False, confirm=None, prompt=None, out=None):
+    """The :class:`stiffbayes.campaign.loop.Backends` of a campaign config's rig.
+
+    ``robot = "sim"``: the simulator (:func:`stiffbayes.campaign.loop.make_backends`).
+    ``robot = "ur"``: the serial sensors are opened, then a
+    :class:`~stiffbayes.hardware.ur.URRobot` connects (its payload is set to the
+    tool's) behind a :class:`GuardedRobot` (``armed``, ``confirmed``, ``confirm``);
+    loads go through a :class:`PromptLoadHandler` (``prompt``) or the declared force
+    rig. Every sensor read is checked against faults (:class:`MeasurementInterrupted`).
+    Nothing is left open when building fails.
+    """
+    from stiffbayes.hardware.serial_sensor import SerialSensor
+    from stiffbayes.hardware.ur import URRobot
+
+    cfg = as_campaign_config(config)
+    rig = cfg.rig
+    hw = HardwareConfig.from_rig(rig)
+    if not hw.is_real:  # needs the config's [simulation] (the hidden truth)
+        h = home if home is not None else home_pose(rig.robot, rig.envelope, cfg.settings.home)
+        return make_backends(cfg, h)
+    say = out or (lambda s: print(s, file=sys.stderr))
+    opened = []
+    try:
+        serials = {}
+        for name, table in hw.sensors.items():
+            serials[name] = SerialSensor.from_config(table, where=f"{hw.where} sensor {name!r}", open=True)
+            opened.append(serials[name])
+        driver = None
+        if hw.load_handler == "automatic":
+            kw = {k: v for k, v in hw.force_rig.items() if k != "driver"}
+            factory = _resolve(hw.force_rig["driver"], f"{hw.where} [hardware.force_rig]")
+            try:
+                driver = factory(**kw)
+            except TypeError as exc:
+                raise ConfigurationError(f"{hw.where} [hardware.force_rig]: {exc}") from None
+            opened.append(driver)
+            handler = ForceRigLoadHandler(driver)
+        else:
+            handler = PromptLoadHandler(prompt, hw.prompt_timeout_s, say)
+        ur = URRobot(hw.host, frequency=hw.frequency, speed_cap=hw.speed_cap, acc_cap=hw.acc_cap,
+                     command_timeout=hw.command_timeout_s, connect_timeout=hw.connect_timeout_s,
+                     reconnect_attempts=hw.reconnect_attempts, backoff=hw.backoff_s, stale_after=hw.stale_after_s,
+                     stop_deceleration=hw.stop_deceleration, q_tolerance=hw.q_tolerance, tool_mass=hw.tool_mass,
+                     tool_cog=hw.tool_cog, operator=lambda message: None)
+        opened.append(ur)
+        guard = GuardedRobot(ur, armed=armed, confirmed=confirmed, confirm=confirm, host=hw.host,
+                             prompt_timeout_s=hw.prompt_timeout_s)
+        guard._call("setPayload", lambda: ur.set_payload(hw.tool_mass, hw.tool_cog))  # the tool only, no load
+    except BaseException:
+        for o in reversed(opened):
+            try:
+                o.close()
+            except Exception:  # noqa: BLE001
+                pass
+        raise
+
+    def sensors(experiment: int) -> dict:
+        return {nm: ExperimentSensor(s, guard, nm, experiment) for nm, s in serials.items()}
+
+    closed = []
+
+    def close():
+        if closed:
+            return
+        closed.append(True)
+        for o in [guard, *serials.values(), *([driver] if driver is not None else [])]:
+            try:
+                if callable(getattr(o, "close", None)):
+                    o.close()
+            except Exception:  # noqa: BLE001 - closing must not hide the campaign's error
+                pass
+
+    return Backends(robot=guard, sensors=sensors, load_handler=handler, is_real=True, truth=None, close=close)
+
+
+def _registered_factory(config, home):
+    # the campaign's own path (stiffbayes.campaign.loop.make_backends): armed is enforced by
+    # SafeRobot; the operator confirms interactively on the first motion
+    return build_backends(config, home, armed=True, confirmed=False)
+
+
+register_hardware("ur", _registered_factory)
+
+

@@ -1,0 +1,672 @@
+r"""The adaptive stiffness campaign: propose, check, move, measure, store, update, stop.
+
+The loop of DESIGN §10, one experiment at a time::
+
+    propose (strategy) -> safety check of the route -> move -> settle -> read unloaded
+      -> apply the load (automatic in simulation, an operator prompt on a real rig)
+      -> settle -> read loaded -> remove the load
+      -> store every reading (one committed transaction each, before anything else)
+      -> mark the experiment measured -> Laplace update of the posterior -> stop?
+
+and, when the stopping rule holds (or the budget is spent), a final NUTS fit.
+
+Stopping rule
+-------------
+With the equal-tailed credible interval [k_lo, k_hi] at probability p (0.95) and the
+median k_med of each joint's stiffness, the relative half-width is
+
+.. math:: h_j = \frac{k_{hi,j} - k_{lo,j}}{2\,k_{med,j}}
+
+(:meth:`stiffbayes.inference.posterior.Posterior.summary`); the campaign stops when
+h_j ≤ ``target`` (default 0.10, i.e. "within ±10 % of its median") for every joint the
+rig can excite (:func:`stiffbayes.design.proposals.unexcitable_joints` names the others: they
+keep their prior, are reported, and never block the rule), or after
+``max_experiments`` measured experiments. The rule is checked on the Laplace
+approximation after every experiment and confirmed on the final fit; if the final
+fit misses it and the budget allows, the loop goes on.
+
+Strategies
+----------
+``adaptive``  :func:`stiffbayes.design.proposals.next_experiment` with any criterion of the
+              design module (A, D, worst, eig, task) on the current posterior draws;
+``random``    a uniformly random candidate pose and a random load case;
+``offline``   the classical batch D-optimal design at the prior mean
+              (:func:`stiffbayes.design.proposals.offline_design`), in its order;
+``thesis``    the thesis's protocol (seed 000 §5.2-5.3, :func:`stiffbayes.design.protocols.
+              thesis_design`): its poses, the rig's load closest to the thesis's
+              1.904 kg on 0.5 m;
+``oracle``    (simulation only, a benchmark reference) the greedy design of
+              ``adaptive`` linearised at the *true* stiffness: the posterior draws
+              shifted so that their mean is the truth (same covariance).
+
+Candidate poses and routes (:mod:`stiffbayes.campaign.routes`)
+------------------------------------------------------
+Every strategy but ``offline``/``thesis`` draws from one *candidate pool*: poses that
+pass :func:`stiffbayes.hardware.safety.pose_ok` and whose straight moveJ path from the home
+pose stays above the table and inside the workspace box (:func:`reachable_from`),
+so that every candidate can be reached directly or through home. Each motion is
+planned by :func:`plan_route` (direct, else via home, with
+:func:`stiffbayes.hardware.safety.check_motion`) and then commanded through
+:class:`stiffbayes.hardware.safety.SafeRobot`; a route the safety layer refuses is logged in
+the store and the experiment is marked ``refused``.
+
+Resume
+------
+Everything a campaign needs is in its store (settings, rig, prior, the simulated
+truth): :func:`resume_campaign` refits the posterior from the measured experiments
+and goes on. An experiment whose readings are incomplete (status still ``planned``)
+is marked ``failed`` and redone as a new experiment with the same pose and load;
+its partial readings are never used.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from stiffbayes.campaign.backends import make_backends
+from stiffbayes.campaign.config import (
+    DEMO_DESCRIPTION,
+    DEMO_RIG,
+    STRATEGIES,
+    CampaignConfig,
+    CampaignSettings,
+    _store_config,
+    as_campaign_config,
+    campaign_config_from_dict,
+    config_from_store,
+    demo_config,
+    draw_true_stiffness,
+    load_campaign_config,
+    simulation_from_dict,
+)
+from stiffbayes.campaign.routes import (
+    _FATAL_CHECKS,
+    candidate_pool,
+    home_pose,
+    nearest_equivalent,
+    plan_route,
+    reachable_from,
+)
+from stiffbayes.errors import ConfigurationError, HardwareError, SafetyError, StiffbayesError
+from stiffbayes.hardware.bundle import AutomaticLoadHandler, Backends, OperatorLoadHandler
+
+__all__ = [
+    "STRATEGIES",
+    "CampaignSettings",
+    "CampaignConfig",
+    "CampaignResult",
+    "PlannedExperiment",
+    "AutomaticLoadHandler",
+    "OperatorLoadHandler",
+    "Backends",
+    "as_campaign_config",
+    "load_campaign_config",
+    "campaign_config_from_dict",
+    "draw_true_stiffness",
+    "simulation_from_dict",
+    "home_pose",
+    "reachable_from",
+    "candidate_pool",
+    "plan_route",
+    "nearest_equivalent",
+    "relative_halfwidths",
+    "target_reached",
+    "run_campaign",
+    "resume_campaign",
+    "config_from_store",
+    "dry_run",
+    "demo_config",
+    "DEMO_RIG",
+    "DEMO_DESCRIPTION",
+]
+
+#: consecutive refused experiments after which the campaign stops
+_MAX_REFUSALS_IN_A_ROW = 20
+
+
+# ============================================================ stopping quantity
+def relative_halfwidths(log_k_draws, prob: float = 0.95) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    r"""(h, median, lo, hi) per joint from log-k draws: h = (k_hi − k_lo) / (2 k_med).
+
+    The equal-tailed interval at ``prob`` of k = exp(θ), as
+    :meth:`stiffbayes.inference.posterior.Posterior.summary` computes it.
+    """
+    k = np.exp(np.asarray(log_k_draws, dtype=np.float64))
+    lo, med, hi = np.quantile(k, [(1 - prob) / 2, 0.5, (1 + prob) / 2], axis=0)
+    return (hi - lo) / (2 * med), med, lo, hi
+
+
+def target_reached(halfwidths, identifiable, target: float) -> bool:
+    """Every identifiable joint's relative half-width ≤ target."""
+    h = np.asarray(halfwidths)
+    idx = np.asarray(identifiable, dtype=int)
+    return bool(idx.size == 0 or np.all(h[idx] <= target))
+
+
+# ==================================================================== results
+@dataclasses.dataclass(frozen=True, eq=False)
+class CampaignResult:
+    """What a campaign returns (immutable).
+
+    Attributes
+    ----------
+    posterior : stiffbayes.inference.posterior.Posterior, the final fit
+    n_experiments : number of measured experiments
+    history_n : (T,) measured experiments at each update
+    history : (T, n) relative half-widths of every joint at each update
+    stopped_reason : "target" (rule met), "max_experiments" (budget spent)
+    reached_target : whether the final posterior meets the rule
+    identifiable : joints (0-based) the rule applies to
+    unexcitable : joints the rig cannot excite (reported, prior only)
+    store_path : the campaign store
+    strategy, criterion, target : as run
+    n_refused : experiments the safety layer refused
+    wall_s : wall time of this call [s]
+    """
+
+    posterior: object
+    n_experiments: int
+    history_n: np.ndarray
+    history: np.ndarray
+    stopped_reason: str
+    reached_target: bool
+    identifiable: tuple
+    unexcitable: tuple
+    store_path: Path
+    strategy: str
+    criterion: str
+    target: float
+    n_refused: int = 0
+    wall_s: float = 0.0
+
+    def __post_init__(self):
+        for name in ("history_n", "history"):
+            a = np.array(getattr(self, name))
+            a.setflags(write=False)
+            object.__setattr__(self, name, a)
+
+    def summary(self, prob: float = 0.95):
+        """The final posterior's per-joint summary (a DataFrame)."""
+        return self.posterior.summary(prob, warn=False)
+
+    def experiments_to_target(self) -> int | None:
+        """The first experiment count at which the rule held (None if never)."""
+        idx = np.asarray(self.identifiable, dtype=int)
+        for n_e, h in zip(self.history_n, self.history):
+            if idx.size == 0 or np.all(h[idx] <= self.target):
+                return int(n_e)
+        return None
+
+
+@dataclasses.dataclass(frozen=True)
+class PlannedExperiment:
+    """A proposed experiment: pose, load, and how it was chosen."""
+
+    q: np.ndarray
+    load_index: int
+    criterion: str
+    score: float | None
+    why: str
+    slot: int | None = None  # position in a fixed plan (offline / thesis)
+    pool_index: int | None = None  # candidate of the pool it came from (adaptive, random)
+
+
+# =================================================================== proposers
+class _Proposer:
+    """Chooses the next experiment for a strategy (holds the fixed plan or pool)."""
+
+    def __init__(self, config: CampaignConfig, home, truth, prior):
+        from stiffbayes.design.proposals import offline_design
+        from stiffbayes.design.protocols import thesis_design
+
+        self.config, self.rig, self.s = config, config.rig, config.settings
+        self.truth = None if truth is None else np.log(np.asarray(truth, dtype=np.float64))
+        if self.s.strategy == "oracle" and self.truth is None:
+            raise ConfigurationError("strategy 'oracle' needs the true stiffness: only a simulated rig has one")
+        rig, s = self.rig, self.s
+        self.pool = None
+        self.plan = None
+        if s.strategy in ("adaptive", "random", "oracle"):
+            self.pool = candidate_pool(rig.robot, rig.envelope, home, s.n_candidates, seed=s.seed)
+        elif s.strategy == "offline":
+            d = offline_design(rig.robot, rig, s.max_experiments, prior, n_candidates=s.n_candidates, seed=s.seed)
+            m = rig.envelope.joint_margin
+            self.plan = [(nearest_equivalent(rig.robot, d.q[i], home, m), int(d.load_indices[i]), f"D-optimal at the prior mean, point {i + 1} of {len(d.q)}")
+                         for i in range(len(d.q))]
+        else:  # thesis
+            t = thesis_design(rig.robot, s.max_experiments, seed=s.seed)
+            li = _closest_load(rig, t.load)
+            m = rig.envelope.joint_margin
+            self.plan = [(nearest_equivalent(rig.robot, t.q[i], home, m), li,
+                          f"thesis protocol (seed 000 §5.2), zone {t.zone_name[i] or 'outside'}, load {rig.load_names[li]!r}")
+                         for i in range(len(t.q))]
+
+    def propose(self, step: int, draws: np.ndarray, slot: int, excluded: set) -> PlannedExperiment | None:
+        from stiffbayes.design.proposals import next_experiment
+
+        s, rig = self.s, self.rig
+        if self.plan is not None:
+            if slot >= len(self.plan):
+                return None
+            q, li, why = self.plan[slot]
+            return PlannedExperiment(np.asarray(q), li, s.strategy, None, why, slot)
+        rng = np.random.default_rng(np.random.SeedSequence([s.seed, step, 0xD1CE]))
+        if s.strategy == "random":
+            keep = np.array([i for i in range(len(self.pool)) if i not in excluded])
+            if keep.size == 0:
+                return None
+            i = int(keep[rng.integers(keep.size)])
+            return PlannedExperiment(self.pool[i], int(rng.integers(rig.n_loads)), "random", None,
+                                     "uniformly random candidate pose and load case", pool_index=i)
+        if s.strategy == "oracle":
+            draws = draws - draws.mean(axis=0) + self.truth
+        pool = self.pool
+        if excluded:  # keep the shape (one compilation): replace refused candidates
+            keep = np.array([i for i in range(len(pool)) if i not in excluded])
+            if keep.size == 0:
+                return None
+            pool = pool[np.resize(keep, len(pool))]
+        prop = next_experiment(draws, rig, criterion=s.criterion, n_draws=s.n_draws, seed=s.seed * 100003 + step,
+                               refine=s.refine and not excluded, candidates=pool)
+        tag = s.criterion if s.strategy == "adaptive" else f"oracle-{s.criterion}"
+        near = int(np.argmin(np.sum((self.pool - prop.q) ** 2, axis=1)))  # the candidate it came from (or was refined from)
+        return PlannedExperiment(np.asarray(prop.q), int(prop.load_index), tag, float(prop.score), prop.why, pool_index=near)
+
+
+def _closest_load(rig, load) -> int:
+    """Index of the rig load closest to ``load`` (same kind; mass and offset)."""
+    from stiffbayes.mechanics.loads import HangingMass
+
+    best, best_d = 0, math.inf
+    for i, l in enumerate(rig.loads):
+        if type(l) is not type(load):
+            continue
+        d = abs(float(l.mass) - float(load.mass)) if isinstance(l, HangingMass) else 0.0
+        d += float(np.linalg.norm(np.asarray(l.offset_tool) - np.asarray(load.offset_tool)))
+        if d < best_d:
+            best, best_d = i, d
+    return best
+
+
+# ====================================================================== loop
+class _Fitter:
+    """Laplace updates of the posterior from the store's measured experiments."""
+
+    def __init__(self, rig, prior, settings):
+        from stiffbayes.data.table import Meta
+
+        self.rig, self.prior, self.s = rig, prior, settings
+        self.meta = Meta(robot=rig.robot, robot_ref=rig.robot_ref, sensors=dict(rig.sensors), loads={}, source=None)
+        self.state = None
+
+    def _dataset(self, frame):
+        from stiffbayes.data.table import Dataset
+
+        return Dataset(frame=frame.reset_index(drop=True), meta=self.meta)
+
+    def update(self, frame_new, step: int):
+        """Add the rows of new experiments; returns (log-k draws, identified mask)."""
+        from stiffbayes.inference.fits import laplace_start, laplace_update
+
+        if len(frame_new) == 0 and self.state is None:
+            return self.prior_draws(step), np.zeros(self.rig.robot.n_joints, bool)
+        ds = self._dataset(frame_new)
+        seed = self.s.seed * 7919 + step
+        if self.state is None:
+            self.state = laplace_start(ds, prior=self.prior, num_draws=self.s.laplace_draws, seed=seed)
+        else:
+            self.state = laplace_update(self.state, ds, seed=seed)
+        return self.state.log_k_draws(), np.asarray(self.state.design.identified)
+
+    def prior_draws(self, step: int) -> np.ndarray:
+        rng = np.random.default_rng(np.random.SeedSequence([self.s.seed, step, 0x9A1]))
+        mu, sd = np.asarray(self.prior.log_k_mean), np.asarray(self.prior.log_k_sd)
+        return rng.normal(mu, sd, (self.s.laplace_draws, mu.size))
+
+    def final(self, frame, method: str):
+        from stiffbayes.inference.fits import fit
+
+        s = self.s
+        if method == "laplace" and self.state is not None:
+            return self.state.posterior()
+        return fit(self._dataset(frame), method=method, prior=self.prior, num_chains=s.final_chains, num_samples=s.final_samples,
+                   num_warmup=s.final_warmup, seed=s.seed, progress=False)
+
+
+def _fmt_widths(h) -> str:
+    return " ".join(f"{100 * v:.0f}%" if v < 10 else ">999%" for v in h)
+
+
+def _settle(robot, settings) -> None:
+    """Wait until the robot reports steady (``settle_timeout_s`` at most), then ``dwell_s``."""
+    t0 = time.monotonic()
+    while not robot.is_steady():
+        if time.monotonic() - t0 > settings.settle_timeout_s:
+            raise HardwareError(f"robot not steady after {settings.settle_timeout_s:g} s; campaign stopped")
+        time.sleep(0.05)
+    if settings.dwell_s > 0:
+        time.sleep(settings.dwell_s)
+
+
+def _summary_dict(h, med, lo, hi, identified) -> dict:
+    return {"joint": list(range(1, len(h) + 1)), "median": med, "ci_low": lo, "ci_high": hi, "rel_halfwidth": h, "identified": identified}
+
+
+def _measure(store, safe, backends: Backends, rig, settings, home, idx: int, plan: PlannedExperiment) -> tuple[np.ndarray, np.ndarray]:
+    """Move, read unloaded, load, read loaded, unload; every reading committed at once."""
+    from stiffbayes.mechanics.loads import wrench_base
+
+    load, name = rig.loads[plan.load_index], rig.load_names[plan.load_index]
+    for q in plan_route(rig.robot, rig.envelope, safe.actual_q(), plan.q, home, speed=safe.speed, acc=safe.acc,
+                        payload_kg=safe.payload_kg):
+        safe.move_joints(q)
+        _settle(safe, settings)
+    q_act = np.asarray(safe.actual_q(), dtype=np.float64)
+    sensors = backends.sensors(idx)
+    unloaded = {nm: np.asarray(b.read(), dtype=np.float64) for nm, b in sensors.items()}
+    backends.load_handler.apply(safe, load, name)
+    try:
+        _settle(safe, settings)
+        loaded = {nm: np.asarray(b.read(), dtype=np.float64) for nm, b in sensors.items()}
+    finally:
+        backends.load_handler.remove(safe, load, name)
+    from stiffbayes.mechanics.sensors import differential
+
+    for nm in sensors:
+        sensor = rig.sensors[nm]
+        d = np.asarray(differential(sensor, unloaded[nm], loaded[nm]), dtype=np.float64)
+        # stored as (unloaded = 0, loaded = differential) only where the absolute readings
+        # do not difference linearly (pose tracker rotations); else as read
+        if np.allclose(loaded[nm] - unloaded[nm], d, rtol=0, atol=1e-15):
+            store.record_reading(idx, nm, unloaded[nm], loaded[nm], sigma=sensor.sigma)
+        else:
+            store.record_reading(idx, nm, np.zeros_like(d), d, sigma=sensor.sigma)
+    return q_act, np.asarray(wrench_base(rig.robot, load, q_act), dtype=np.float64)
+
+
+class _Session:
+    """One run (or resumed run) of a campaign over its store."""
+
+    def __init__(self, config: CampaignConfig, store, *, backends=None, armed=False, progress=True, out=None):
+        from stiffbayes.design.proposals import unexcitable_joints
+        from stiffbayes.hardware.safety import SafeRobot
+        from stiffbayes.inference.priors import default_prior
+
+        self.config, self.store = config, store
+        self.rig, self.s = config.rig, config.settings
+        self.prior = config.prior if config.prior is not None else default_prior(self.rig.robot)
+        self.home = home_pose(self.rig.robot, self.rig.envelope, self.s.home)
+        self.backends = backends if backends is not None else make_backends(config, self.home)
+        self.unexcitable = tuple(int(j) for j in unexcitable_joints(self.rig))
+        self.identifiable = tuple(j for j in range(self.rig.robot.n_joints) if j not in self.unexcitable)
+        self.safe = SafeRobot(self.backends.robot, self.rig.robot, self.rig.envelope, armed=armed, is_real=self.backends.is_real,
+                              on_refusal=lambda reason: None)
+        self.progress, self.out = progress, out
+
+    def run(self) -> CampaignResult:
+        t0 = time.perf_counter()
+        store, s, rig = self.store, self.s, self.rig
+        fitter = _Fitter(rig, self.prior, s)
+        proposer = _Proposer(self.config, self.home, self.backends.truth, self.prior)
+        frame, _ = store.readings_table()
+        exps = store.experiments()
+        measured = [int(i) for i in exps.loc[exps.status == "measured", "experiment"]]
+        slots = [int(c.split("#")[1]) for c in exps.loc[exps.status.isin(["measured", "refused"]), "criterion"].dropna() if "#" in str(c)]
+        next_slot = max(slots) + 1 if slots else 0
+        hist_n, hist = self._history()
+        draws, identified = fitter.update(frame, len(measured))
+        n_done = len(measured)
+        if n_done:
+            h, *_ = relative_halfwidths(draws, s.prob)
+            if not hist_n or hist_n[-1] != n_done:
+                hist_n.append(n_done), hist.append(h)
+        redo = [self._redo_row(r) for r in exps.loc[exps.status == "planned"].itertuples()]
+        excluded: set = set()
+        n_refused = int((exps.status == "refused").sum())
+        from tqdm import tqdm
+
+        bar = tqdm(total=s.max_experiments, initial=n_done, desc=f"campaign ({s.strategy})", unit="exp", file=sys.stderr,
+                   disable=not self.progress, dynamic_ncols=True)
+        reason, final, margin, refused_in_a_row = None, None, 1.0, 0
+        try:
+            while True:
+                h, *_ = relative_halfwidths(draws, s.prob)
+                bar.set_postfix_str("±" + _fmt_widths(h))
+                if n_done and target_reached(h * margin, self.identifiable, s.target):
+                    reason = "target"
+                elif n_done >= s.max_experiments:
+                    reason = "max_experiments"
+                if reason is not None:
+                    final = fitter.final(store.readings_table()[0], s.final_method)
+                    hf = final.summary(s.prob, warn=False)["rel_halfwidth"].to_numpy()
+                    if reason == "target" and not target_reached(hf, self.identifiable, s.target) and n_done < s.max_experiments:
+                        # the final fit is wider than the Laplace updates: measure on until the
+                        # Laplace widths, scaled by the observed ratio, meet the target
+                        idx = np.asarray(self.identifiable, dtype=int)
+                        margin = max(margin * 1.01, float(np.max(hf[idx] / np.maximum(h[idx], 1e-300))))
+                        self._say(f"final {final.method} fit misses the target (±{100 * float(np.max(hf[idx])):.1f}%); measuring on")
+                        reason, final = None, None
+                    else:
+                        break
+                if redo:
+                    plan = redo.pop(0)
+                else:
+                    plan = proposer.propose(n_done, draws, next_slot, excluded)
+                    if plan is None:
+                        reason = "plan_exhausted"
+                        final = fitter.final(store.readings_table()[0], s.final_method)
+                        break
+                idx = self._plan_in_store(plan)
+                try:
+                    q_act, wrench = _measure(store, self.safe, self.backends, rig, s, self.home, idx, plan)
+                except SafetyError as err:
+                    store.log_refusal(plan.q, str(err), experiment=idx, load=rig.loads[plan.load_index])
+                    n_refused += 1
+                    refused_in_a_row += 1
+                    if getattr(err, "check", None) in _FATAL_CHECKS or refused_in_a_row >= _MAX_REFUSALS_IN_A_ROW:
+                        raise SafetyError(f"campaign stopped after {refused_in_a_row} refused experiment(s) in a row; last: {err}") from None
+                    if plan.slot is not None:
+                        next_slot = plan.slot + 1
+                    elif plan.pool_index is not None:
+                        excluded.add(plan.pool_index)
+                    self._say(f"experiment {idx} refused by the safety layer: {err}")
+                    continue
+                store.mark_experiment(idx, "measured", reason=plan.why, q=q_act, wrench=wrench)
+                refused_in_a_row = 0
+                if plan.slot is not None:
+                    next_slot = plan.slot + 1
+                n_done += 1
+                new = store.readings_table()[0]
+                draws, identified = fitter.update(new[new.experiment == idx], n_done)
+                h, med, lo, hi = relative_halfwidths(draws, s.prob)
+                store.record_fit(n_done, "laplace", _summary_dict(h, med, lo, hi, identified), n_experiments=n_done)
+                hist_n.append(n_done), hist.append(h)
+                bar.update(1)
+        except BaseException:
+            bar.close()
+            raise
+        bar.close()
+        hf = final.summary(s.prob, warn=False)["rel_halfwidth"].to_numpy()
+        reached = target_reached(hf, self.identifiable, s.target)
+        blob = _netcdf_bytes(final)
+        fs = final.summary(s.prob, warn=False)
+        store.record_fit(n_done, final.method, {c: fs[c].tolist() for c in fs.columns}, posterior=blob, n_experiments=n_done)
+        store.set_status("finished")
+        return CampaignResult(
+            posterior=final, n_experiments=n_done, history_n=np.asarray(hist_n, dtype=int),
+            history=np.asarray(hist, dtype=np.float64).reshape(len(hist), rig.robot.n_joints), stopped_reason=reason,
+            reached_target=reached, identifiable=self.identifiable, unexcitable=self.unexcitable, store_path=store.path,
+            strategy=s.strategy, criterion=s.criterion, target=s.target, n_refused=n_refused, wall_s=time.perf_counter() - t0,
+        )
+
+    def _say(self, msg: str) -> None:
+        if self.out is not None:
+            self.out(msg)
+
+    def _history(self) -> tuple[list, list]:
+        hn, hh = [], []
+        for f in self.store.fits():
+            if f["method"] != "laplace" or "rel_halfwidth" not in f["summary"]:
+                continue
+            hn.append(int(f["n_experiments"])), hh.append(np.asarray(f["summary"]["rel_halfwidth"], dtype=np.float64))
+        return hn, hh
+
+    def _redo_row(self, r) -> PlannedExperiment:
+        """An interrupted experiment: mark it failed, plan it again (same pose and load)."""
+        crit = str(r.criterion) if r.criterion is not None else ""
+        slot = int(crit.split("#")[1]) if "#" in crit else None
+        li = int(r.load_index) if r.load_index is not None and not (isinstance(r.load_index, float) and math.isnan(r.load_index)) else 0
+        why = str(r.reason) if isinstance(r.reason, str) and r.reason else "as planned"
+        self.store.mark_experiment(int(r.experiment), "failed", reason="interrupted before all its readings were stored; redone")
+        return PlannedExperiment(np.asarray(r.q, dtype=np.float64), li, crit.split("#")[0] or self.s.strategy,
+                                 None if r.score is None or (isinstance(r.score, float) and math.isnan(r.score)) else float(r.score),
+                                 f"{why} (redo of interrupted experiment {int(r.experiment)})", slot)
+
+    def _plan_in_store(self, plan: PlannedExperiment) -> int:
+        crit = plan.criterion if plan.slot is None else f"{plan.criterion}#{plan.slot}"
+        idx = self.store.add_experiment(plan.q, self.rig.loads[plan.load_index], load_index=plan.load_index, criterion=crit, score=plan.score)
+        self.store.mark_experiment(idx, "planned", reason=plan.why)  # why it was chosen, kept for a redo
+        return idx
+
+
+def _netcdf_bytes(posterior) -> bytes:
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        p = Path(d) / "posterior.nc"
+        posterior.to_netcdf(p)
+        return p.read_bytes()
+
+
+def run_campaign(
+    config_or_rig,
+    store_path=None,
+    *,
+    strategy: str | None = None,
+    criterion: str | None = None,
+    target: float | None = None,
+    max_experiments: int | None = None,
+    seed: int | None = None,
+    simulation: dict | None = None,
+    prior=None,
+    backends: Backends | None = None,
+    armed: bool = False,
+    progress: bool = True,
+    out: Callable[[str], None] | None = None,
+    **settings,
+) -> CampaignResult:
+    """Run a new campaign into a store (module docstring).
+
+    Parameters
+    ----------
+    config_or_rig : CampaignConfig, Rig, campaign-config dict, or a campaign / rig TOML path
+    store_path : the store file (default: the config's ``store``); it must not
+        already hold a campaign (use :func:`resume_campaign`)
+    strategy, criterion, target, max_experiments, seed, **settings : override the
+        config's :class:`CampaignSettings`
+    simulation : dict overriding the config's ``[simulation]`` table (``k_true``, ``seed`` ...)
+    prior : stiffbayes.inference.priors.Prior overriding the config's
+    backends : Backends to use instead of the ones the rig's ``[hardware]`` names
+    armed : a real robot moves only when True
+    progress : show the tqdm progress bar (current interval half-widths)
+
+    Returns
+    -------
+    CampaignResult
+    """
+    from stiffbayes.campaign.store import CampaignStore, StoreError
+
+    config = as_campaign_config(config_or_rig)
+    cs = config.settings.replace(strategy=strategy, criterion=criterion, target=target, max_experiments=max_experiments, seed=seed, **settings)
+    sim = config.simulation if simulation is None else simulation_from_dict(simulation, config.rig.robot, "argument 'simulation'")
+    config = dataclasses.replace(config, settings=cs, simulation=sim, prior=prior if prior is not None else config.prior)
+    path = store_path if store_path is not None else config.store
+    if path is None:
+        raise ConfigurationError("run_campaign: no store path (argument 'store_path' or the config's 'store')")
+    with CampaignStore(path) as store, store.session():
+        if store.has_campaign():
+            raise StoreError(f"{path}: the store already holds a campaign; resume it (stiffbayes campaign resume {path}) or choose another store")
+        store.create_campaign(config.rig.robot_ref, dict(config.rig.sensors), config=_store_config(config), rig=config.rig.to_dict(),
+                              n_joints=config.rig.robot.n_joints)
+        return _run_session(config, store, backends=backends, armed=armed, progress=progress, out=out)
+
+
+def _run_session(config, store, **kw) -> CampaignResult:
+    session = _Session(config, store, **kw)
+    try:
+        return session.run()
+    except StiffbayesError:
+        store.set_status("stopped")
+        raise
+    finally:
+        try:
+            session.backends.close()
+        except Exception:  # noqa: BLE001 - closing must not hide the original error
+            pass
+
+
+def resume_campaign(store_path, *, backends: Backends | None = None, armed: bool = False, progress: bool = True,
+                    out: Callable[[str], None] | None = None, max_experiments: int | None = None) -> CampaignResult:
+    """Resume (or finish) the campaign of a store: refit from every measured experiment,
+    redo the interrupted ones, go on until the stopping rule (module docstring).
+
+    ``max_experiments`` may raise the stored budget.
+    """
+    from stiffbayes.campaign.store import CampaignStore, StoreError
+
+    p = Path(store_path)
+    if not p.is_file():
+        raise StoreError(f"{p}: store file not found")
+    with CampaignStore(p, create=False) as store, store.session():
+        config = config_from_store(store)
+        if max_experiments is not None:
+            config = dataclasses.replace(config, settings=config.settings.replace(max_experiments=max_experiments))
+        store.set_status("running")
+        return _run_session(config, store, backends=backends, armed=armed, progress=progress, out=out)
+
+
+def dry_run(config_or_rig, *, n: int | None = None, strategy: str | None = None, out: Callable[[str], None] = print) -> list[PlannedExperiment]:
+    """Print the planned motions without moving anything (no backend, no store).
+
+    The fixed plans (``offline``, ``thesis``) are printed in full (or their first
+    ``n``); ``random`` its first ``n`` (default 5) draws; ``adaptive`` only the first
+    proposal (the later ones depend on the measurements). Each line gives the
+    route from the home pose (direct or via home), the load and the safety verdict.
+    """
+    from stiffbayes.inference.priors import default_prior
+
+    config = as_campaign_config(config_or_rig)
+    if strategy is not None:
+        config = dataclasses.replace(config, settings=config.settings.replace(strategy=strategy))
+    rig, s = config.rig, config.settings
+    prior = config.prior if config.prior is not None else default_prior(rig.robot)
+    home = home_pose(rig.robot, rig.envelope, s.home)
+    truth = np.asarray(config.simulation["k_true"]) if s.strategy == "oracle" and config.simulation else None
+    proposer = _Proposer(config, home, truth, prior)
+    fitter = _Fitter(rig, prior, s)
+    count = {"adaptive": 1, "oracle": 1, "random": n or 5}.get(s.strategy, n or s.max_experiments)
+    plans, q_now = [], home
+    speed, acc = float(rig.envelope.speed_cap), float(rig.envelope.acc_cap)
+    out(f"dry run: {s.strategy} campaign on rig {rig.name!r} ({rig.robot.name}); home q = {np.round(home, 4).tolist()} rad; nothing moves")
+    for i in range(count):
+        plan = proposer.propose(i, fitter.prior_draws(i), i, set())
+        if plan is None:
+            break
+        plans.append(plan)
+        try:
+            route = plan_route(rig.robot, rig.envelope, q_now, plan.q, home, speed=speed, acc=acc, payload_kg=0.0)
+            verdict = "direct" if len(route) == 1 else "via home"
+            q_now = plan.q
+        except SafetyError as err:
+            verdict = f"REFUSED: {err}"
+        out(f"  experiment {i}: moveJ to q = {np.round(plan.q, 4).tolist()} rad ({verdict}); load {rig.load_names[plan.load_index]!r}; {plan.why}")
+    if s.strategy in ("adaptive", "oracle"):
+        out("  (later adaptive experiments depend on the measurements and are chosen while the campaign runs)")
+    return plans

@@ -1,0 +1,879 @@
+"""The campaign store: one SQLite file per campaign (DESIGN §10).
+
+Every reading goes to the store *before anything else happens* (the robot does not
+move again until :meth:`CampaignStore.record_reading` has returned): each write is
+one transaction, committed before the method returns, on a database in WAL mode
+with ``synchronous=FULL``, so a campaign killed at any point (SIGKILL, power loss)
+loses no reading it has recorded and resumes from the file.
+
+Tables
+------
+``campaign``   one row: config (JSON), robot (reference as written: a built-in name
+               or a path), sensors (JSON: the sidecar tables of DESIGN §7), rig
+               (JSON), created, updated, status (``running`` | ``finished`` |
+               ``stopped`` | ``failed``).
+``experiment`` one row per planned experiment: idx, q (JSON, rad), load (JSON, the
+               sidecar table of :func:`stiffbayes.mechanics.loads.load_to_dict`), load_index,
+               wrench (JSON [f; m], N and Nm, base frame), status (``planned`` |
+               ``measured`` | ``failed`` | ``refused``), reason, criterion, score,
+               planned_at, updated_at, measured_at.
+``reading``    one row per scalar reading: experiment, sensor, component, unloaded,
+               loaded, value = loaded - unloaded (SI), sigma (NULL when unknown),
+               good (0/1), recorded_at.
+``refusal``    every motion the safety layer refused: experiment (or NULL), q, load,
+               reason, at.
+``fit``        step, method, summary (JSON), posterior (netCDF bytes or NULL),
+               posterior_path (or NULL), created.
+
+The measurement table (DESIGN §7) is :meth:`CampaignStore.readings_table`: the good
+readings of measured experiments, with the sidecar as a dict; :func:`export_table`
+writes it as CSV/Parquet plus ``data.toml``.
+
+One campaign session (a run or a resume) at a time: :meth:`CampaignStore.session`
+holds an exclusive ``flock`` on the sidecar ``<store>.lock`` for the session's life,
+so a second ``campaign run``/``resume`` on the same store (which would command the
+robot from two processes) is refused with the first one's pid. The kernel drops the
+lock when its holder dies, however it dies, so a killed campaign resumes at once.
+Readers (``export``, ``report``, ``summary``) do not take it.
+
+Errors a user can cause (a file that is not a store, a store written by a newer
+stiffbayes, a locked database, a store in use by another session, an unknown
+experiment) raise :class:`StoreError`, a
+:class:`~stiffbayes.errors.DataError`, whose one-line message names the path.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import datetime as _dt
+import json
+import math
+import os
+import sqlite3
+from pathlib import Path
+
+try:
+    import fcntl
+except ImportError:  # not POSIX: no session lock
+    fcntl = None
+
+import numpy as np
+import pandas as pd
+
+from stiffbayes.errors import DataError
+
+__all__ = [
+    "CampaignStore",
+    "StoreError",
+    "ResumeState",
+    "SCHEMA_VERSION",
+    "EXPERIMENT_STATUSES",
+    "integrity_check",
+    "export_table",
+    "WRENCH_COLUMNS",
+]
+
+#: schema version written to ``PRAGMA user_version``
+SCHEMA_VERSION = 1
+#: ``PRAGMA application_id`` of a stiffbayes store ("SBST")
+APPLICATION_ID = 0x53425354
+EXPERIMENT_STATUSES = ("planned", "measured", "failed", "refused")
+CAMPAIGN_STATUSES = ("running", "finished", "stopped", "failed")
+#: the wrench columns of the measurement table (DESIGN §7)
+WRENCH_COLUMNS = ("fx_N", "fy_N", "fz_N", "mx_Nm", "my_Nm", "mz_Nm")
+
+_SCHEMA = """
+CREATE TABLE campaign (
+    id INTEGER PRIMARY KEY CHECK (id = 1),
+    config TEXT NOT NULL,
+    robot TEXT NOT NULL,
+    n_joints INTEGER NOT NULL,
+    sensors TEXT NOT NULL,
+    rig TEXT,
+    created TEXT NOT NULL,
+    updated TEXT NOT NULL,
+    status TEXT NOT NULL CHECK (status IN ('running', 'finished', 'stopped', 'failed'))
+);
+CREATE TABLE experiment (
+    idx INTEGER PRIMARY KEY,
+    q TEXT NOT NULL,
+    load TEXT,
+    load_index INTEGER,
+    wrench TEXT,
+    status TEXT NOT NULL CHECK (status IN ('planned', 'measured', 'failed', 'refused')),
+    reason TEXT,
+    criterion TEXT,
+    score REAL,
+    planned_at TEXT NOT NULL,
+    updated_at TEXT NOT NULL,
+    measured_at TEXT
+);
+CREATE TABLE reading (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    experiment INTEGER NOT NULL REFERENCES experiment(idx),
+    sensor TEXT NOT NULL,
+    component INTEGER NOT NULL,
+    unloaded REAL NOT NULL,
+    loaded REAL NOT NULL,
+    value REAL NOT NULL,
+    sigma REAL,
+    good INTEGER NOT NULL CHECK (good IN (0, 1)),
+    recorded_at TEXT NOT NULL
+);
+CREATE INDEX reading_experiment ON reading(experiment);
+CREATE TABLE refusal (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    experiment INTEGER,
+    q TEXT,
+    load TEXT,
+    reason TEXT NOT NULL,
+    at TEXT NOT NULL
+);
+CREATE TABLE fit (
+    step INTEGER NOT NULL,
+    method TEXT NOT NULL,
+    summary TEXT NOT NULL,
+    posterior BLOB,
+    posterior_path TEXT,
+    n_experiments INTEGER,
+    created TEXT NOT NULL,
+    PRIMARY KEY (step, method)
+);
+"""
+
+
+class StoreError(DataError):
+    """The campaign store cannot be used (not a store, newer schema, locked, bad call)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class ResumeState:
+    """Where a campaign stands in its store (what :meth:`CampaignStore.resume_state` returns).
+
+    Attributes
+    ----------
+    status : campaign status
+    n_experiments : number of experiment rows
+    measured : indices of the measured experiments (their readings are complete)
+    pending : indices still ``planned`` (interrupted or not started: redo them)
+    failed, refused : indices of failed / refused experiments
+    next_index : index the next new experiment gets
+    n_readings : number of good readings of measured experiments
+    last_fit_step : step of the newest fit (or None)
+    config : the campaign config dict
+    """
+
+    status: str
+    n_experiments: int
+    measured: tuple
+    pending: tuple
+    failed: tuple
+    refused: tuple
+    next_index: int
+    n_readings: int
+    last_fit_step: int | None
+    config: dict
+
+
+def _now() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="microseconds")
+
+
+def _jsonable(obj):
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if hasattr(obj, "tolist") and not isinstance(obj, (str, bytes)):
+        return _jsonable(obj.tolist())
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
+
+
+def _dumps(obj) -> str:
+    try:
+        return json.dumps(_jsonable(obj), allow_nan=False)
+    except (TypeError, ValueError) as exc:
+        raise StoreError(f"cannot store value as JSON ({exc})") from None
+
+
+def _vector(x, name: str, *, n: int | None = None) -> list[float]:
+    try:
+        arr = np.asarray(x, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise StoreError(f"argument {name!r}: not a numeric vector") from None
+    if n is not None and arr.size != n:
+        raise StoreError(f"argument {name!r}: expected {n} values, got {arr.size}")
+    if not np.all(np.isfinite(arr)):
+        raise StoreError(f"argument {name!r}: non-finite value")
+    return [float(v) for v in arr]
+
+
+def _load_dict(load):
+    if load is None or isinstance(load, dict):
+        return load
+    from stiffbayes.mechanics.loads import load_to_dict
+
+    return load_to_dict(load)
+
+
+def _sensor_dicts(sensors) -> dict:
+    """Sensors as sidecar tables (DESIGN §7): dicts pass through, objects are converted."""
+    if not isinstance(sensors, dict) or not sensors:
+        raise StoreError("argument 'sensors': expected a non-empty dict name -> sensor")
+    out = {}
+    for name, s in sensors.items():
+        if isinstance(s, dict):
+            out[str(name)] = dict(s)
+            continue
+        from stiffbayes.mechanics import sensors as _sensors
+
+        to_dict = getattr(_sensors, "sensor_to_dict", None)
+        if to_dict is None:
+            raise StoreError(f"argument 'sensors': cannot serialise sensor {name!r} (no sensors.sensor_to_dict)")
+        out[str(name)] = to_dict(s)
+    return out
+
+
+def _robot_ref(robot) -> tuple[str, int | None]:
+    if isinstance(robot, (str, Path)):
+        p = Path(robot)
+        if p.suffix == ".toml" or p.exists():
+            return str(p.resolve()), None  # paths are stored absolute (the sidecar resolves them)
+        return str(robot), None
+    name = getattr(robot, "name", None)
+    n = getattr(robot, "n_joints", None)
+    if name is None or n is None:
+        raise StoreError("argument 'robot': expected a robot reference (name or path) or a Robot")
+    source = getattr(robot, "source", "")
+    # a robot loaded from a file keeps its path in ``source`` only for custom files;
+    # the built-in ones are referenced by name
+    from stiffbayes.kinematics.robots import list_robots
+
+    if name in list_robots():
+        return name, int(n)
+    if source and Path(str(source)).suffix == ".toml" and Path(str(source)).exists():
+        return str(source), int(n)
+    raise StoreError(f"argument 'robot': robot {name!r} is not built in; pass its TOML path as 'robot'")
+
+
+class CampaignStore:
+    """A campaign's SQLite store (WAL, ``synchronous=FULL``, one transaction per write).
+
+    Parameters
+    ----------
+    path : str or Path
+        The store file; created (with the schema) if it does not exist.
+    timeout : float
+        Seconds to wait for a lock held by another connection before failing with a
+        :class:`StoreError` naming the path.
+    create : bool
+        If False, a missing file is an error instead of being created.
+
+    Examples
+    --------
+    >>> store = CampaignStore("campaign.db")                      # doctest: +SKIP
+    >>> store.create_campaign("ur5", {"tracker": {...}}, config={}) # doctest: +SKIP
+    >>> i = store.add_experiment(q, load, wrench=w)                # doctest: +SKIP
+    >>> store.record_reading(i, "tracker", unloaded, loaded, sigma=2e-5)  # doctest: +SKIP
+    >>> store.mark_experiment(i, "measured")                       # doctest: +SKIP
+    """
+
+    def __init__(self, path, *, timeout: float = 10.0, create: bool = True):
+        self.path = Path(path)
+        self._where = str(self.path)
+        exists = self.path.exists()
+        if not exists and not create:
+            raise StoreError(f"{self._where}: store file not found")
+        if exists and self.path.is_dir():
+            raise StoreError(f"{self._where}: is a directory, not a store file")
+        try:
+            self._con = sqlite3.connect(str(self.path), timeout=float(timeout), isolation_level=None)
+        except sqlite3.Error as exc:
+            raise StoreError(f"{self._where}: cannot open store ({exc})") from None
+        try:
+            self._setup(fresh=not exists or self.path.stat().st_size == 0)
+        except BaseException:
+            self._con.close()
+            raise
+
+    # ------------------------------------------------------------------ plumbing
+    def _error(self, exc: sqlite3.Error, what: str) -> StoreError:
+        msg = str(exc)
+        if "locked" in msg or "busy" in msg:
+            return StoreError(f"{self._where}: store is locked by another process ({what})")
+        if "not a database" in msg or "malformed" in msg:
+            return StoreError(f"{self._where}: not a stiffbayes store or corrupted ({msg})")
+        return StoreError(f"{self._where}: {what} failed ({msg})")
+
+    def _setup(self, fresh: bool) -> None:
+        con = self._con
+        try:
+            if not fresh:
+                app_id = con.execute("PRAGMA application_id").fetchone()[0]
+                version = con.execute("PRAGMA user_version").fetchone()[0]
+                if app_id == 0 and version == 0 and not con.execute("SELECT COUNT(*) FROM sqlite_master").fetchone()[0]:
+                    fresh = True  # an empty database (e.g. killed before the schema was committed)
+                elif app_id != APPLICATION_ID:
+                    raise StoreError(f"{self._where}: not a stiffbayes campaign store (an SQLite file of another application)")
+                if version > SCHEMA_VERSION:
+                    raise StoreError(
+                        f"{self._where}: store schema version {version} is newer than this stiffbayes supports ({SCHEMA_VERSION}); upgrade stiffbayes"
+                    )
+            mode = con.execute("PRAGMA journal_mode=WAL").fetchone()[0]
+            if str(mode).lower() != "wal":
+                raise StoreError(f"{self._where}: cannot switch the store to WAL mode (got {mode!r})")
+            con.execute("PRAGMA synchronous=FULL")
+            con.execute("PRAGMA foreign_keys=ON")
+            if fresh:
+                con.execute("BEGIN IMMEDIATE")
+                if not con.execute("SELECT COUNT(*) FROM sqlite_master").fetchone()[0]:  # nobody else made it meanwhile
+                    for stmt in filter(None, (s.strip() for s in _SCHEMA.split(";"))):
+                        con.execute(stmt)
+                    con.execute(f"PRAGMA application_id={APPLICATION_ID}")
+                    con.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
+                con.execute("COMMIT")
+        except StoreError:
+            raise
+        except sqlite3.Error as exc:
+            if con.in_transaction:
+                con.execute("ROLLBACK")
+            raise self._error(exc, "opening the store") from None
+
+    def _write(self, what: str, fn):
+        """Run ``fn(con)`` in one IMMEDIATE transaction, committed before returning."""
+        con = self._con
+        try:
+            con.execute("BEGIN IMMEDIATE")
+        except sqlite3.Error as exc:
+            raise self._error(exc, what) from None
+        try:
+            result = fn(con)
+            con.execute("COMMIT")
+        except StoreError:
+            con.execute("ROLLBACK")
+            raise
+        except sqlite3.IntegrityError as exc:
+            con.execute("ROLLBACK")
+            raise StoreError(f"{self._where}: {what} refused by the store ({exc})") from None
+        except sqlite3.Error as exc:
+            if con.in_transaction:
+                con.execute("ROLLBACK")
+            raise self._error(exc, what) from None
+        return result
+
+    def _read(self, sql: str, params=(), what: str = "reading the store"):
+        try:
+            return self._con.execute(sql, params).fetchall()
+        except sqlite3.Error as exc:
+            raise self._error(exc, what) from None
+
+    def close(self) -> None:
+        """Close the connection (everything is already committed)."""
+        self._con.close()
+
+    def session(self):
+        """:func:`session_lock` of this store (a context manager), for a run or a resume."""
+        return session_lock(self.path)
+
+    def __enter__(self) -> "CampaignStore":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"CampaignStore({self._where!r})"
+
+    # ------------------------------------------------------------------ campaign
+    def create_campaign(self, robot, sensors, *, config: dict | None = None, rig: dict | None = None, n_joints: int | None = None) -> None:
+        """Write the campaign record (once per store).
+
+        Parameters
+        ----------
+        robot : str, Path or Robot
+            The robot reference as the sidecar writes it (a built-in name or a TOML
+            path), or a built-in :class:`~stiffbayes.kinematics.robot.Robot`.
+        sensors : dict
+            name -> sensor object or its sidecar table (DESIGN §7).
+        config : dict
+            The campaign configuration (JSON-serialisable).
+        rig : dict, optional
+            The rig description (JSON-serialisable).
+        n_joints : int, optional
+            Number of joints, required when ``robot`` is a string that is not built in.
+        """
+        ref, n = _robot_ref(robot)
+        if n is None:
+            if n_joints is None:
+                from stiffbayes.kinematics.robots import load_robot
+
+                try:
+                    n = load_robot(ref).n_joints
+                except Exception as exc:  # noqa: BLE001 - any failure means we cannot infer n
+                    raise StoreError(f"argument 'robot': cannot load {ref!r} to count its joints ({exc}); pass n_joints") from None
+            else:
+                n = int(n_joints)
+        sens = _dumps(_sensor_dicts(sensors))
+        cfg = _dumps(config or {})
+        rig_json = None if rig is None else _dumps(rig)
+
+        def fn(con):
+            if con.execute("SELECT COUNT(*) FROM campaign").fetchone()[0]:
+                raise StoreError(f"{self._where}: the store already holds a campaign (resume it instead)")
+            now = _now()
+            con.execute(
+                "INSERT INTO campaign (id, config, robot, n_joints, sensors, rig, created, updated, status) VALUES (1, ?, ?, ?, ?, ?, ?, ?, 'running')",
+                (cfg, ref, n, sens, rig_json, now, now),
+            )
+
+        self._write("creating the campaign", fn)
+
+    def has_campaign(self) -> bool:
+        """Whether the campaign record exists."""
+        return bool(self._read("SELECT COUNT(*) FROM campaign")[0][0])
+
+    def campaign(self) -> dict:
+        """The campaign record: config, robot, n_joints, sensors, rig, created, updated, status."""
+        rows = self._read("SELECT config, robot, n_joints, sensors, rig, created, updated, status FROM campaign WHERE id = 1")
+        if not rows:
+            raise StoreError(f"{self._where}: the store holds no campaign yet")
+        cfg, robot, n, sens, rig, created, updated, status = rows[0]
+        return {
+            "config": json.loads(cfg),
+            "robot": robot,
+            "n_joints": int(n),
+            "sensors": json.loads(sens),
+            "rig": None if rig is None else json.loads(rig),
+            "created": created,
+            "updated": updated,
+            "status": status,
+        }
+
+    def set_status(self, status: str) -> None:
+        """Set the campaign status (``running`` | ``finished`` | ``stopped`` | ``failed``)."""
+        if status not in CAMPAIGN_STATUSES:
+            raise StoreError(f"argument 'status': must be one of {CAMPAIGN_STATUSES}, got {status!r}")
+        self._require_campaign()
+        self._write("setting the campaign status", lambda con: con.execute("UPDATE campaign SET status = ?, updated = ? WHERE id = 1", (status, _now())))
+
+    def _require_campaign(self) -> int:
+        rows = self._read("SELECT n_joints FROM campaign WHERE id = 1")
+        if not rows:
+            raise StoreError(f"{self._where}: the store holds no campaign yet (call create_campaign first)")
+        return int(rows[0][0])
+
+    # ---------------------------------------------------------------- experiments
+    def add_experiment(self, q, load=None, *, wrench=None, load_index: int | None = None, criterion: str | None = None, score: float | None = None, index: int | None = None) -> int:
+        """Plan an experiment (status ``planned``) and return its index.
+
+        Parameters
+        ----------
+        q : (n,) joint configuration [rad]
+        load : HangingMass, ForcePull, dict or None
+            The load case (stored as its sidecar table).
+        wrench : (6,) optional
+            [f; m] at the TCP in the base frame [N, Nm]; may also be given (or
+            replaced) when the experiment is marked measured.
+        load_index : index of the load in the rig's list (optional)
+        criterion, score : how it was chosen (optional)
+        index : explicit index (default: one more than the largest so far)
+        """
+        n = self._require_campaign()
+        qj = _dumps(_vector(q, "q", n=n))
+        lj = None if load is None else _dumps(_load_dict(load))
+        wj = None if wrench is None else _dumps(_vector(wrench, "wrench", n=6))
+        sc = None if score is None else float(score)
+
+        def fn(con):
+            idx = index
+            if idx is None:
+                idx = con.execute("SELECT COALESCE(MAX(idx) + 1, 0) FROM experiment").fetchone()[0]
+            elif con.execute("SELECT 1 FROM experiment WHERE idx = ?", (int(idx),)).fetchone():
+                raise StoreError(f"{self._where}: experiment {idx} already exists")
+            now = _now()
+            con.execute(
+                "INSERT INTO experiment (idx, q, load, load_index, wrench, status, criterion, score, planned_at, updated_at) VALUES (?, ?, ?, ?, ?, 'planned', ?, ?, ?, ?)",
+                (int(idx), qj, lj, None if load_index is None else int(load_index), wj, criterion, sc, now, now),
+            )
+            return int(idx)
+
+        return self._write("adding an experiment", fn)
+
+    def _check_experiment(self, con, experiment: int) -> str:
+        row = con.execute("SELECT status FROM experiment WHERE idx = ?", (int(experiment),)).fetchone()
+        if row is None:
+            raise StoreError(f"{self._where}: no experiment {experiment}")
+        return row[0]
+
+    def mark_experiment(self, experiment: int, status: str, reason: str | None = None, *, q=None, wrench=None) -> None:
+        """Set an experiment's status (``planned|measured|failed|refused``) and reason.
+
+        ``q`` and ``wrench`` replace the planned values (e.g. the actual joint
+        configuration reported by the robot and the wrench applied there).
+        """
+        if status not in EXPERIMENT_STATUSES:
+            raise StoreError(f"argument 'status': must be one of {EXPERIMENT_STATUSES}, got {status!r}")
+        n = self._require_campaign()
+        qj = None if q is None else _dumps(_vector(q, "q", n=n))
+        wj = None if wrench is None else _dumps(_vector(wrench, "wrench", n=6))
+
+        def fn(con):
+            self._check_experiment(con, experiment)
+            now = _now()
+            con.execute(
+                "UPDATE experiment SET status = ?, reason = ?, updated_at = ?, measured_at = CASE WHEN ? = 'measured' THEN ? ELSE measured_at END, "
+                "q = COALESCE(?, q), wrench = COALESCE(?, wrench) WHERE idx = ?",
+                (status, reason, now, status, now, qj, wj, int(experiment)),
+            )
+
+        self._write(f"marking experiment {experiment}", fn)
+
+    def experiments(self) -> pd.DataFrame:
+        """All experiments as a DataFrame (q, wrench as arrays; load as its table)."""
+        rows = self._read("SELECT idx, q, load, load_index, wrench, status, reason, criterion, score, planned_at, measured_at FROM experiment ORDER BY idx")
+        cols = ["experiment", "q", "load", "load_index", "wrench", "status", "reason", "criterion", "score", "planned_at", "measured_at"]
+        recs = []
+        for r in rows:
+            rec = dict(zip(cols, r))
+            rec["q"] = np.asarray(json.loads(rec["q"]))
+            rec["load"] = None if rec["load"] is None else json.loads(rec["load"])
+            rec["wrench"] = None if rec["wrench"] is None else np.asarray(json.loads(rec["wrench"]))
+            recs.append(rec)
+        return pd.DataFrame.from_records(recs, columns=cols)
+
+    def completed_experiments(self) -> list[int]:
+        """Indices of the measured experiments (their readings are all committed)."""
+        return [int(r[0]) for r in self._read("SELECT idx FROM experiment WHERE status = 'measured' ORDER BY idx")]
+
+    # ------------------------------------------------------------------ readings
+    def record_reading(self, experiment: int, sensor: str, unloaded, loaded, *, sigma=None, good: bool = True, components=None) -> list[int]:
+        """Store one sensor reading (all its components) in one committed transaction.
+
+        Parameters
+        ----------
+        experiment : experiment index
+        sensor : sensor name (a key of the campaign's sensors)
+        unloaded, loaded : scalar or (m,) absolute readings [SI]
+        sigma : scalar or (m,), optional noise scale [SI] (NULL when unknown)
+        good : False for a reading taken across a fault (kept, never used)
+        components : (m,) ints, optional (default 0..m-1)
+
+        Returns
+        -------
+        The row ids. ``value = loaded - unloaded`` is stored alongside.
+        """
+        u = np.atleast_1d(np.asarray(unloaded, dtype=np.float64)).reshape(-1)
+        lo = np.atleast_1d(np.asarray(loaded, dtype=np.float64)).reshape(-1)
+        if u.shape != lo.shape:
+            raise StoreError(f"record_reading: 'unloaded' has {u.size} values but 'loaded' has {lo.size}")
+        if not (np.all(np.isfinite(u)) and np.all(np.isfinite(lo))):
+            raise StoreError(f"record_reading: non-finite reading for sensor {sensor!r} in experiment {experiment}")
+        m = u.size
+        comps = np.arange(m) if components is None else np.asarray(components).reshape(-1)
+        if comps.size != m:
+            raise StoreError(f"record_reading: 'components' has {comps.size} entries, expected {m}")
+        if sigma is None:
+            sig = [None] * m
+        else:
+            s = np.broadcast_to(np.asarray(sigma, dtype=np.float64), (m,))
+            if np.any(~np.isfinite(s)) or np.any(s <= 0):
+                raise StoreError(f"record_reading: 'sigma' must be positive and finite for sensor {sensor!r}")
+            sig = [float(v) for v in s]
+        sensors = self.campaign()["sensors"]
+        if str(sensor) not in sensors:
+            raise StoreError(f"record_reading: unknown sensor {sensor!r}; the campaign has {sorted(sensors)}")
+
+        def fn(con):
+            self._check_experiment(con, experiment)
+            now = _now()
+            ids = []
+            for c, a, b, s in zip(comps, u, lo, sig):
+                cur = con.execute(
+                    "INSERT INTO reading (experiment, sensor, component, unloaded, loaded, value, sigma, good, recorded_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                    (int(experiment), str(sensor), int(c), float(a), float(b), float(b - a), s, int(bool(good)), now),
+                )
+                ids.append(int(cur.lastrowid))
+            return ids
+
+        return self._write(f"recording a reading of experiment {experiment}", fn)
+
+    def readings(self) -> pd.DataFrame:
+        """Every stored reading (good or not, any experiment status) as a DataFrame."""
+        rows = self._read("SELECT id, experiment, sensor, component, unloaded, loaded, value, sigma, good, recorded_at FROM reading ORDER BY id")
+        cols = ["id", "experiment", "sensor", "component", "unloaded", "loaded", "value", "sigma", "good", "recorded_at"]
+        df = pd.DataFrame.from_records(rows, columns=cols)
+        df["good"] = df["good"].astype(bool)
+        return df
+
+    def invalidate_readings(self, experiment: int, reason: str | None = None) -> int:
+        """Flag every reading of ``experiment`` as not good (e.g. taken across a fault)."""
+
+        def fn(con):
+            self._check_experiment(con, experiment)
+            cur = con.execute("UPDATE reading SET good = 0 WHERE experiment = ?", (int(experiment),))
+            if reason is not None:
+                con.execute("UPDATE experiment SET reason = ?, updated_at = ? WHERE idx = ?", (reason, _now(), int(experiment)))
+            return int(cur.rowcount)
+
+        return self._write(f"invalidating the readings of experiment {experiment}", fn)
+
+    # ------------------------------------------------------------------ refusals
+    def log_refusal(self, q, reason: str, *, experiment: int | None = None, load=None) -> int:
+        """Log a motion the safety layer refused; marks ``experiment`` refused if given."""
+        if not reason:
+            raise StoreError("log_refusal: 'reason' must be a non-empty text")
+        qj = None if q is None else _dumps(_vector(q, "q"))
+        lj = None if load is None else _dumps(_load_dict(load))
+
+        def fn(con):
+            now = _now()
+            if experiment is not None:
+                self._check_experiment(con, experiment)
+                con.execute("UPDATE experiment SET status = 'refused', reason = ?, updated_at = ? WHERE idx = ?", (reason, now, int(experiment)))
+            cur = con.execute("INSERT INTO refusal (experiment, q, load, reason, at) VALUES (?, ?, ?, ?, ?)", (experiment, qj, lj, str(reason), now))
+            return int(cur.lastrowid)
+
+        return self._write("logging a refusal", fn)
+
+    def refusals(self) -> pd.DataFrame:
+        """Every logged refusal (experiment, q, load, reason, at)."""
+        rows = self._read("SELECT id, experiment, q, load, reason, at FROM refusal ORDER BY id")
+        recs = [
+            {"id": r[0], "experiment": r[1], "q": None if r[2] is None else np.asarray(json.loads(r[2])), "load": None if r[3] is None else json.loads(r[3]), "reason": r[4], "at": r[5]}
+            for r in rows
+        ]
+        return pd.DataFrame.from_records(recs, columns=["id", "experiment", "q", "load", "reason", "at"])
+
+    # ---------------------------------------------------------------------- fits
+    def record_fit(self, step: int, method: str, summary, *, posterior=None, n_experiments: int | None = None) -> None:
+        """Store a fit: its summary (a DataFrame or JSON-able dict) and the posterior.
+
+        ``posterior`` is netCDF bytes (embedded), a path to a ``.nc`` file (the path
+        is stored, not the bytes), or None. A second fit with the same (step, method)
+        replaces the first.
+        """
+        if isinstance(summary, pd.DataFrame):
+            summary = json.loads(summary.to_json(orient="split"))
+        sj = _dumps(summary)
+        blob, path = None, None
+        if isinstance(posterior, (bytes, bytearray, memoryview)):
+            blob = sqlite3.Binary(bytes(posterior))
+        elif posterior is not None:
+            path = str(posterior)
+
+        def fn(con):
+            con.execute(
+                "INSERT OR REPLACE INTO fit (step, method, summary, posterior, posterior_path, n_experiments, created) VALUES (?, ?, ?, ?, ?, ?, ?)",
+                (int(step), str(method), sj, blob, path, n_experiments, _now()),
+            )
+
+        self._write(f"recording fit {step}", fn)
+
+    def fits(self) -> list[dict]:
+        """All fits (step, method, summary, posterior bytes or None, posterior_path, n_experiments, created)."""
+        rows = self._read("SELECT step, method, summary, posterior, posterior_path, n_experiments, created FROM fit ORDER BY step, created")
+        return [
+            {"step": r[0], "method": r[1], "summary": json.loads(r[2]), "posterior": None if r[3] is None else bytes(r[3]), "posterior_path": r[4], "n_experiments": r[5], "created": r[6]}
+            for r in rows
+        ]
+
+    def latest_fit(self, method: str | None = None) -> dict | None:
+        """The newest fit (optionally of one method), or None."""
+        fits = [f for f in self.fits() if method is None or f["method"] == method]
+        return fits[-1] if fits else None
+
+    # -------------------------------------------------------------------- tables
+    def readings_table(self) -> tuple[pd.DataFrame, dict]:
+        """The measurement table of DESIGN §7 and its sidecar dict.
+
+        One row per good scalar reading of a *measured* experiment, columns
+        ``experiment, q1_rad..qn_rad, fx_N fy_N fz_N mx_Nm my_Nm mz_Nm, sensor,
+        component, value, sigma`` (SI; ``sigma`` NaN where unknown). The sidecar has
+        ``robot`` (the reference), ``sensors`` (their tables) and ``loads`` (one table
+        per distinct load, named ``load<k>``).
+
+        An experiment without a stored wrench gets it from its load and q through
+        :func:`stiffbayes.mechanics.loads.wrench_base` (with the campaign's robot).
+        """
+        camp = self.campaign()
+        n = camp["n_joints"]
+        exps = self._read("SELECT idx, q, load, wrench FROM experiment WHERE status = 'measured' ORDER BY idx")
+        rows = self._read(
+            "SELECT r.experiment, r.sensor, r.component, r.value, r.sigma FROM reading r JOIN experiment e ON e.idx = r.experiment "
+            "WHERE e.status = 'measured' AND r.good = 1 ORDER BY r.experiment, r.id"
+        )
+        exp_q, exp_w, loads = {}, {}, {}
+        robot = None
+        for idx, qj, lj, wj in exps:
+            q = np.asarray(json.loads(qj), dtype=np.float64)
+            load = None if lj is None else json.loads(lj)
+            if load is not None:
+                key = json.dumps({k: v for k, v in load.items()}, sort_keys=True)
+                loads.setdefault(key, load)
+            if wj is not None:
+                w = np.asarray(json.loads(wj), dtype=np.float64)
+            elif load is None:
+                w = np.zeros(6)
+            else:
+                from stiffbayes.kinematics.robots import load_robot
+                from stiffbayes.mechanics.loads import load_from_dict, wrench_base
+
+                if robot is None:
+                    robot = load_robot(camp["robot"])
+                w = np.asarray(wrench_base(robot, load_from_dict(load, where=f"{self._where}: experiment {idx} load"), q))
+            exp_q[idx], exp_w[idx] = q, w
+        cols = ["experiment"] + [f"q{j + 1}_rad" for j in range(n)] + list(WRENCH_COLUMNS) + ["sensor", "component", "value", "sigma"]
+        recs = []
+        for e, sensor, comp, value, sigma in rows:
+            recs.append([int(e), *exp_q[e].tolist(), *exp_w[e].tolist(), sensor, int(comp), float(value), np.nan if sigma is None else float(sigma)])
+        frame = pd.DataFrame.from_records(recs, columns=cols)
+        frame = frame.astype({"experiment": "int64", "component": "int64", "value": "float64", "sigma": "float64", **{c: "float64" for c in cols[1 : 1 + n + 6]}})
+        frame["sensor"] = frame["sensor"].astype(object)
+        sidecar = {"robot": camp["robot"], "sensors": camp["sensors"]}
+        if loads:
+            sidecar["loads"] = {f"load{k}": v for k, v in enumerate(loads.values())}
+        return frame, sidecar
+
+    def resume_state(self) -> ResumeState:
+        """Where the campaign stands (see :class:`ResumeState`)."""
+        camp = self.campaign()
+        rows = self._read("SELECT idx, status FROM experiment ORDER BY idx")
+        by = {s: tuple(int(i) for i, st in rows if st == s) for s in EXPERIMENT_STATUSES}
+        n_read = self._read(
+            "SELECT COUNT(*) FROM reading r JOIN experiment e ON e.idx = r.experiment WHERE e.status = 'measured' AND r.good = 1"
+        )[0][0]
+        last = self._read("SELECT MAX(step) FROM fit")[0][0]
+        return ResumeState(
+            status=camp["status"],
+            n_experiments=len(rows),
+            measured=by["measured"],
+            pending=by["planned"],
+            failed=by["failed"],
+            refused=by["refused"],
+            next_index=(max(int(i) for i, _ in rows) + 1) if rows else 0,
+            n_readings=int(n_read),
+            last_fit_step=None if last is None else int(last),
+            config=camp["config"],
+        )
+
+    def integrity_check(self) -> list[str]:
+        """``PRAGMA integrity_check`` of this store: ``["ok"]`` when sound."""
+        return [r[0] for r in self._read("PRAGMA integrity_check", what="checking integrity")]
+
+
+_SESSIONS: dict[str, int] = {}  # lock files this process holds -> nesting depth
+
+
+def lock_path(store_path) -> Path:
+    """The sidecar file whose ``flock`` marks a running session: ``<store>.lock``."""
+    p = Path(store_path)
+    return p.with_name(p.name + ".lock")
+
+
+@contextlib.contextmanager
+def session_lock(store_path):
+    """Hold the store's session lock (exclusive, non-blocking) for a run or a resume.
+
+    Re-entrant within a process (the hardware driver holds it across its pauses and
+    the resumes it makes). The file keeps the holder's pid while it is held.
+
+    Raises
+    ------
+    StoreError
+        Another process holds it: its pid is in the message.
+    """
+    path = lock_path(store_path)
+    key = os.path.realpath(path)
+    if fcntl is None or key in _SESSIONS:
+        _SESSIONS[key] = _SESSIONS.get(key, 0) + 1
+        try:
+            yield path
+        finally:
+            _SESSIONS[key] -= 1
+            if not _SESSIONS[key]:
+                del _SESSIONS[key]
+        return
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as exc:
+        raise StoreError(f"{path}: cannot open the session lock ({exc.strerror})") from None
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 64, 0).decode("ascii", "replace").strip() or "unknown"
+            raise StoreError(
+                f"{store_path}: another campaign session (pid {holder}) is running on this store; "
+                "wait for it to finish or stop it, then resume"
+            ) from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode("ascii"), 0)
+        _SESSIONS[key] = 1
+        try:
+            yield path
+        finally:
+            del _SESSIONS[key]
+            os.ftruncate(fd, 0)
+            fcntl.flock(fd, fcntl.LOCK_UN)
+    finally:
+        os.close(fd)
+
+
+def integrity_check(path) -> tuple[bool, list[str]]:
+    """Run ``PRAGMA integrity_check`` on a store file; returns (ok, messages).
+
+    Opens the file read-only (no schema is created, WAL content is included).
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise StoreError(f"{p}: store file not found")
+    try:
+        con = sqlite3.connect(f"file:{p}?mode=ro", uri=True, timeout=10.0)
+    except sqlite3.Error as exc:
+        raise StoreError(f"{p}: cannot open store ({exc})") from None
+    try:
+        msgs = [r[0] for r in con.execute("PRAGMA integrity_check").fetchall()]
+        fk = con.execute("PRAGMA foreign_key_check").fetchall()
+    except sqlite3.Error as exc:
+        raise StoreError(f"{p}: not a stiffbayes store or corrupted ({exc})") from None
+    finally:
+        con.close()
+    msgs += [f"foreign key violation in table {r[0]} row {r[1]}" for r in fk]
+    return msgs == ["ok"], msgs
+
+
+def export_table(store_path, out) -> tuple[Path, Path]:
+    """Write a store's measurement table (CSV or Parquet by suffix) and its sidecar.
+
+    Parameters
+    ----------
+    store_path : the campaign store
+    out : the table path (``.csv`` or ``.parquet``); the sidecar TOML goes beside it
+        (``data.csv`` -> ``data.toml``, :func:`stiffbayes.data.table.sidecar_path`).
+
+    Written by :func:`stiffbayes.data.table.write_table` (validated, atomic). The ``sigma``
+    column is left out when no reading has one. Returns (table path, sidecar path).
+    """
+    from stiffbayes.data import table as _data
+    from stiffbayes.kinematics.robots import load_robot
+    from stiffbayes.mechanics.loads import load_from_dict
+    from stiffbayes.mechanics.sensors import sensor_from_dict
+
+    where = str(store_path)
+    with CampaignStore(store_path, create=False) as store:
+        frame, sidecar = store.readings_table()
+    if frame["sigma"].isna().all():
+        frame = frame.drop(columns=["sigma"])
+    robot = load_robot(sidecar["robot"])
+    sensors = {
+        name: sensor_from_dict(table, n_joints=robot.n_joints, where=f"{where}: campaign sensor {name!r}")
+        for name, table in sidecar["sensors"].items()
+    }
+    loads = {name: load_from_dict(table, where=f"{where}: {name}") for name, table in sidecar.get("loads", {}).items()}
+    meta = _data.Meta(robot=robot, robot_ref=sidecar["robot"], sensors=sensors, loads=loads, source=None)
+    return _data.write_table(_data.Dataset(frame=frame.reset_index(drop=True), meta=meta), out)

@@ -1,0 +1,547 @@
+r"""Design criteria: how much a (pose, load) experiment would teach (DESIGN §9).
+
+Every criterion has the positional signature of :mod:`stiffbayes.design.proposals`::
+
+    criterion(draws, robot, sensors, q, loads, **context) -> scores   # (C, L), higher = better
+
+The linear model
+----------------
+For one experiment the differential readings of all sensors, stacked (M rows), are
+y = H x + ε with x = 1/k = exp(−θ), H = S(q) diag(J(q)ᵀ w(q)) (seed 000 eq. 96-98,
+:func:`stiffbayes.mechanics.sensors.design_matrix`) and ε ~ N(0, R), R = diag(σ²). Linearised
+in θ at a draw θ_s:
+
+.. math:: G_s = \frac{\partial y}{\partial \theta} = -H\,\mathrm{diag}(x_s), \qquad
+          \tilde G_s = R^{-1/2} G_s
+
+and the Gaussian update of the current covariance Σ of θ is
+Σ' = (Σ⁻¹ + Gᵀ R⁻¹ G)⁻¹ = Σ − Σ G̃ᵀ (I + G̃ Σ G̃ᵀ)⁻¹ G̃ Σ (Woodbury).
+
+Criteria (pseudo-Bayesian: each linearised criterion is averaged over the draws,
+each draw with its own G_s; Σ is the covariance of all draws)
+
+- ``A``: expected reduction of Σ_j Var(θ_j): tr Σ − tr Σ' = tr(S_s⁻¹ G̃ Σ Σ G̃ᵀ) with
+  S_s = I + G̃ Σ G̃ᵀ.
+- ``D`` (linearised EIG): ½ log det(I + R^{-1/2} G Σ Gᵀ R^{-1/2}) = ½ log det S_s, the
+  mutual information of the linear-Gaussian model.
+- ``worst``: reduction of the largest variance, max_j Σ_jj − max_j Σ'_jj.
+- ``eig``: nested Monte-Carlo expected information gain of the *nonlinear* model
+  y = H exp(−θ) + ε (the reference the others are checked against; Ryan 2003):
+  EIG ≈ (1/N) Σ_n [log p(y_n|θ_n) − log (1/M) Σ_m p(y_n|θ_m)] with N outer and M
+  inner draws (defaults 256 and 512) and y_n simulated from θ_n.
+- ``task`` (after Klimchik & Pashkevich): reduction of the predicted variance of the
+  TCP deflection δp = J_v K⁻¹ Jᵀ w_t at the user's task pose q_t and wrench w_t;
+  with H_t = J_v(q_t) diag(J(q_t)ᵀ w_t), G_t = −H_t diag(x_s):
+  tr(G_t Σ G_tᵀ) − tr(G_t Σ' G_tᵀ) = tr(S_s⁻¹ G̃ Σ G_tᵀ G_t Σ G̃ᵀ)  [m²].
+
+All linearised criteria reduce to traces and log-determinants of M×M matrices
+G̃ Q_s G̃ᵀ = H̃ (D_s Q D_s) H̃ᵀ, so H̃ = R^{-1/2} H is computed once per candidate
+(the Jacobians do not depend on the draws; draws only scale its columns) and the
+work is batched over candidates (``lax.map`` over blocks, vmapped inside) × draws,
+with a closed-form (unrolled) Cholesky of the small M×M systems.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from stiffbayes.errors import ConfigurationError
+from stiffbayes.kinematics.chain import fk, jacobian_base
+from stiffbayes.mechanics.loads import force_and_offset
+from stiffbayes.mechanics.sensors import Sensor, sensor_jacobian
+
+__all__ = [
+    "CRITERIA",
+    "EIG_OUTER",
+    "EIG_INNER",
+    "design_matrices",
+    "posterior_covariance",
+    "criterion_a",
+    "criterion_d",
+    "criterion_worst",
+    "criterion_eig",
+    "criterion_task",
+    "get_criterion",
+    "variance_reduction",
+    "nested_mc_eig",
+    "linear_gaussian_eig",
+]
+
+_LINEAR_KINDS = ("A", "D", "worst", "task")
+#: default nested Monte-Carlo sizes of the ``eig`` criterion (outer N, inner M)
+EIG_OUTER, EIG_INNER = 256, 512
+
+
+# =================================================================== inputs
+def _sensor_tuple(sensors) -> tuple[tuple, tuple]:
+    if isinstance(sensors, Sensor):
+        items = [("sensor", sensors)]
+    elif isinstance(sensors, dict):
+        items = list(sensors.items())
+    else:
+        try:
+            items = [(f"sensor{i}", s) for i, s in enumerate(sensors)]
+        except TypeError:
+            raise ConfigurationError(f"argument 'sensors': expected a sensor, a list or a dict of sensors, got {type(sensors).__name__}") from None
+    if not items:
+        raise ConfigurationError("argument 'sensors': no sensor given")
+    for name, s in items:
+        if not isinstance(s, Sensor):
+            raise ConfigurationError(f"argument 'sensors': {name!r} is not a sensor model ({type(s).__name__})")
+        if s.sigma is None or not float(s.sigma) > 0:
+            raise ConfigurationError(
+                f"argument 'sensors': sensor {name!r} has no noise scale (sigma = infer or 0); experiment design needs sigma > 0"
+            )
+    return tuple(s for _, s in items), tuple(str(n) for n, _ in items)
+
+
+def _load_arrays(robot, loads) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """(L, 3) world-fixed forces [N] and (L, 3) tool-frame points [m] of the loads."""
+    if loads is None or (not isinstance(loads, (list, tuple)) and hasattr(loads, "offset_tool")):
+        loads = [loads]
+    loads = list(loads)
+    if not loads:
+        raise ConfigurationError("argument 'loads': no load case given")
+    fs, rs = zip(*(force_and_offset(robot, l) for l in loads))
+    return jnp.stack([jnp.asarray(f, dtype=jnp.float64) for f in fs]), jnp.stack([jnp.asarray(r, dtype=jnp.float64) for r in rs])
+
+
+def _draws(draws, n: int, name: str = "draws") -> np.ndarray:
+    if hasattr(draws, "log_k_draws"):
+        draws = draws.log_k_draws()
+    try:
+        d = np.asarray(draws, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ConfigurationError(f"argument {name!r}: not a numeric (S, n) array of log-k draws") from None
+    if d.ndim == 1:
+        d = d[None, :]
+    if d.ndim != 2 or d.shape[1] != n:
+        raise ConfigurationError(f"argument {name!r}: expected shape (S, {n}) log-k draws, got {d.shape}")
+    if d.shape[0] < 1 or not np.all(np.isfinite(d)):
+        raise ConfigurationError(f"argument {name!r}: needs at least one finite draw")
+    return d
+
+
+def _candidates(q, n: int) -> np.ndarray:
+    try:
+        a = np.asarray(q, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ConfigurationError("argument 'q': not a numeric (C, n) array of candidate poses") from None
+    if a.ndim == 1:
+        a = a[None, :]
+    if a.ndim != 2 or a.shape[1] != n or a.shape[0] < 1:
+        raise ConfigurationError(f"argument 'q': expected shape (C, {n}) candidate poses, got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ConfigurationError("argument 'q': non-finite joint value")
+    return a
+
+
+def posterior_covariance(draws, cov=None) -> np.ndarray:
+    """Σ of θ = log k: ``cov`` if given (n, n), else the sample covariance of the draws."""
+    d = np.asarray(draws, dtype=np.float64)
+    n = d.shape[1]
+    if cov is None:
+        if d.shape[0] < 2:
+            raise ConfigurationError("argument 'cov': one draw has no covariance; pass cov=(n, n)")
+        c = np.cov(d, rowvar=False).reshape(n, n)
+    else:
+        c = np.asarray(cov, dtype=np.float64)
+        if c.shape != (n, n) or not np.all(np.isfinite(c)):
+            raise ConfigurationError(f"argument 'cov': expected a finite ({n}, {n}) covariance, got shape {c.shape}")
+    c = 0.5 * (c + c.T)
+    if np.min(np.linalg.eigvalsh(c)) < -1e-12 * max(1.0, float(np.max(np.abs(np.diag(c))))):
+        raise ConfigurationError("argument 'cov': not positive semi-definite")
+    return c
+
+
+# ============================================================== linear model
+def _whitened_design(robot, sensors: tuple, force, offset, q):
+    """H̃ = R^{-1/2} H for every load, shape (..., L, M, n); q (..., n)."""
+    t = fk(robot, q)
+    jac = jacobian_base(robot, q)
+    r_base = jnp.einsum("...ij,lj->...li", t[..., :3, :3], offset)  # (..., L, 3)
+    f = jnp.broadcast_to(force, r_base.shape)
+    w = jnp.concatenate([f, jnp.cross(r_base, f)], axis=-1)  # (..., L, 6), loads.wrench_base
+    tau = jnp.einsum("...kn,...lk->...ln", jac, w)  # J^T w (seed 000 eq. 64)
+    s = jnp.concatenate([sensor_jacobian(robot, sen, q) / sen.sigma for sen in sensors], axis=-2)  # (..., M, n)
+    return s[..., None, :, :] * tau[..., :, None, :]
+
+
+def design_matrices(robot, sensors, q, loads, *, whiten: bool = True):
+    r"""Stacked design matrices of every (candidate, load), shape (C, L, M, n).
+
+    .. math:: H_{cl} = \begin{bmatrix} S_1(q_c) \\ \vdots \end{bmatrix}
+              \mathrm{diag}\big(J(q_c)^T w_l(q_c)\big)
+
+    (seed 000 eq. 96-98 for each sensor, :func:`stiffbayes.mechanics.sensors.design_matrix`),
+    rows of sensor k divided by σ_k when ``whiten`` (R^{-1/2} H).
+    """
+    sens, _ = _sensor_tuple(sensors)
+    qa = jnp.asarray(_candidates(q, robot.n_joints))
+    force, offset = _load_arrays(robot, loads)
+    h = _whitened_design_jit(robot, sens, force, offset, qa)
+    if not whiten:
+        sig = jnp.concatenate([jnp.full((s.n_components,), s.sigma) for s in sens])
+        h = h * sig[:, None]
+    return np.asarray(h)
+
+
+_whitened_design_jit = eqx.filter_jit(_whitened_design)
+
+
+# ======================================================= small dense algebra
+def _pairs(m: int) -> list[tuple[int, int]]:
+    """Index pairs (a, b), a <= b, of the packed upper triangle of an m×m matrix."""
+    return [(a, b) for a in range(m) for b in range(a, m)]
+
+
+def _pack(mats) -> np.ndarray:
+    """Symmetric (..., n, n) -> packed upper triangles (K, ...), K = n(n+1)/2."""
+    n = mats.shape[-1]
+    iu, ju = np.triu_indices(n)
+    return np.moveaxis(np.asarray(mats)[..., iu, ju], -1, 0)
+
+
+def _packed_quadratic(h, v):
+    r"""Quadratic forms h_a Q_s h_bᵀ for every row pair (a ≤ b), shape (P, S, X).
+
+    ``h`` (X, M, n); ``v`` (K, S) the packed upper triangles of S symmetric n×n
+    matrices Q_s. With f_{ab,ij} = h_ai h_bj + h_aj h_bi (i < j), h_ai h_bi (i = j),
+    h_a Q h_bᵀ = Σ_{i≤j} f_{ab,ij} Q_ij: one matrix product (P·X, K) @ (K, S)
+    for all candidates and draws at once.
+    """
+    m, n = h.shape[-2], h.shape[-1]
+    iu, ju = np.triu_indices(n)
+    off = jnp.asarray((iu != ju).astype(np.float64))
+    hi, hj = h[..., iu], h[..., ju]  # (X, M, K)
+    feats = jnp.stack([hi[:, a] * hj[:, b] + off * hi[:, b] * hj[:, a] for a, b in _pairs(m)], 0)  # (P, X, K)
+    return jnp.einsum("pxk,ks->psx", feats, v)
+
+
+def _packed_inverse_logdet(entries: dict, m: int):
+    """Inverse (packed dict) and log-determinant of SPD matrices given by their entries.
+
+    ``entries[(a, b)]`` (a <= b) are arrays of one batch shape. A trace-time unrolled
+    Cholesky S = L Lᵀ, then S⁻¹ = L⁻ᵀ L⁻¹: elementwise over the batch, far faster
+    than per-matrix LAPACK calls for millions of small (M×M) systems.
+    """
+    el = {}
+    for j in range(m):
+        acc = entries[(j, j)]
+        for k in range(j):
+            acc = acc - el[(j, k)] ** 2
+        d = jnp.sqrt(acc)
+        el[(j, j)] = d
+        for i in range(j + 1, m):
+            acc = entries[(j, i)]
+            for k in range(j):
+                acc = acc - el[(i, k)] * el[(j, k)]
+            el[(i, j)] = acc / d
+    logdet = 2.0 * sum(jnp.log(el[(i, i)]) for i in range(m))
+    li = {}
+    for i in range(m):
+        li[(i, i)] = 1.0 / el[(i, i)]
+        for j in range(i):
+            acc = el[(i, j)] * li[(j, j)]
+            for k in range(j + 1, i):
+                acc = acc + el[(i, k)] * li[(k, j)]
+            li[(i, j)] = -acc / el[(i, i)]
+    inv = {}
+    for a, b in _pairs(m):
+        acc = li[(b, a)] * li[(b, b)]
+        for k in range(b + 1, m):
+            acc = acc + li[(k, a)] * li[(k, b)]
+        inv[(a, b)] = acc
+    return inv, logdet
+
+
+def _spd_inverse_logdet(s):
+    """Inverse and log-determinant of SPD matrices (..., M, M) (dense in, dense out)."""
+    m = s.shape[-1]
+    inv, logdet = _packed_inverse_logdet({(a, b): s[..., a, b] for a, b in _pairs(m)}, m)
+    rows = [jnp.stack([inv[(min(a, b), max(a, b))] for b in range(m)], -1) for a in range(m)]
+    return jnp.stack(rows, -2), logdet
+
+
+# ========================================================== scoring kernels
+class _Context(eqx.Module):
+    """What a linearised criterion needs besides H̃, packed for :func:`_packed_quadratic`.
+
+    x (S, n) compliances of the draws; cov (n, n) Σ; v_sig (K, S) packed
+    D_s Σ D_s; v_q (K, S) packed Q_s of the criterion (A: D_s Σ Σ D_s; task:
+    (D_s Σ D_s) H_tᵀ H_t (D_s Σ D_s)); w (n, S, n) with w[i, s, j] = x_si Σ_ij.
+    """
+
+    x: jnp.ndarray
+    cov: jnp.ndarray
+    v_sig: jnp.ndarray
+    v_q: jnp.ndarray
+    w: jnp.ndarray
+
+
+def _context(kind: str, draws: np.ndarray, cov: np.ndarray, task_h=None) -> _Context:
+    x = np.exp(-draws)
+    sig_s = x[:, :, None] * cov[None] * x[:, None, :]
+    if kind == "task":
+        ht = np.asarray(task_h)
+        q_s = sig_s @ (ht.T @ ht)[None] @ sig_s
+    else:
+        q_s = x[:, :, None] * (cov @ cov)[None] * x[:, None, :]
+    w = np.transpose(x[:, :, None] * cov[None], (1, 0, 2))
+    return _Context(x=jnp.asarray(x), cov=jnp.asarray(cov), v_sig=jnp.asarray(_pack(sig_s)), v_q=jnp.asarray(_pack(q_s)), w=jnp.asarray(w))
+
+
+def _eval_h(kind: str, h, ctx: _Context):
+    """Criterion of H̃ (X, M, n), averaged over the draws: (X,), or (n, X) for "reduction"."""
+    m = h.shape[-2]
+    n_s = ctx.v_sig.shape[1]
+    if kind in ("A", "task"):  # one product for both quadratic forms
+        k12 = _packed_quadratic(h, jnp.concatenate([ctx.v_sig, ctx.v_q], axis=1))
+        k1, k2 = k12[:, :n_s], k12[:, n_s:]
+    else:
+        k1 = _packed_quadratic(h, ctx.v_sig)  # (P, S, X)
+    pairs = _pairs(m)
+    entries = {pq: k1[i] + (1.0 if pq[0] == pq[1] else 0.0) for i, pq in enumerate(pairs)}
+    inv, logdet = _packed_inverse_logdet(entries, m)
+    if kind == "D":
+        return 0.5 * jnp.mean(logdet, axis=0)
+    if kind in ("A", "task"):
+        tr = sum((1.0 if a == b else 2.0) * inv[(a, b)] * k2[i] for i, (a, b) in enumerate(pairs))
+        return jnp.mean(tr, axis=0)
+    # worst / reduction: d_sj = diag(Σ G̃ᵀ S⁻¹ G̃ Σ)_j with B = G̃ Σ (up to sign)
+    bm = jnp.einsum("xai,isj->asjx", h, ctx.w)  # (M, S, n, X)
+    d = sum((1.0 if a == b else 2.0) * inv[(a, b)][:, None, :] * bm[a] * bm[b] for a, b in pairs)  # (S, n, X)
+    if kind == "reduction":
+        return jnp.mean(d, axis=0)
+    var = jnp.diagonal(ctx.cov)
+    per = jnp.max(var) - jnp.max(var[None, :, None] - d, axis=1)
+    return jnp.mean(per, axis=0)
+
+
+def _blocked(fn, q, batch_size: int):
+    """Apply ``fn`` to blocks of ``batch_size`` candidates (``lax.map``), concatenated."""
+    c = q.shape[0]
+    b = max(1, min(int(batch_size), c))
+    nb = -(-c // b)
+    pad = nb * b - c
+    qp = jnp.concatenate([q, jnp.broadcast_to(q[:1], (pad, q.shape[1]))]) if pad else q
+    out = jax.lax.map(fn, qp.reshape(nb, b, q.shape[1]))
+    return jax.tree_util.tree_map(lambda o: o.reshape((nb * b,) + o.shape[2:])[:c], out)
+
+
+def _candidate_block(kind: str, robot, sensors, force, offset, ctx, qb):
+    h = _whitened_design(robot, sensors, force, offset, qb)  # (B, L, M, n)
+    b, l, m, n = h.shape
+    out = _eval_h(kind, h.reshape(b * l, m, n), ctx)
+    if kind == "reduction":
+        return jnp.transpose(out.reshape(n, b, l), (1, 2, 0))  # (B, L, n)
+    return out.reshape(b, l)
+
+
+@eqx.filter_jit
+def _linear_scores(kind: str, robot, sensors: tuple, force, offset, q, ctx: _Context, batch_size: int):
+    return _blocked(lambda qb: _candidate_block(kind, robot, sensors, force, offset, ctx, qb), q, batch_size)
+
+
+def _nmc_terms(h, x_outer, x_inner, noise):
+    """Per-outer-sample terms of the nested MC EIG for H̃ (L, M, n): shape (L, N)."""
+    mu_o = jnp.einsum("lai,ni->lna", h, x_outer)
+    y = mu_o + noise[None]
+    mu_i = jnp.einsum("lai,mi->lma", h, x_inner)
+    d2 = jnp.sum(y**2, -1)[..., :, None] - 2.0 * jnp.einsum("lna,lma->lnm", y, mu_i) + jnp.sum(mu_i**2, -1)[..., None, :]
+    log_marg = jax.scipy.special.logsumexp(-0.5 * d2, axis=-1) - jnp.log(x_inner.shape[0])
+    return -0.5 * jnp.sum(noise**2, -1)[None] - log_marg
+
+
+@eqx.filter_jit
+def _eig_scores(robot, sensors: tuple, force, offset, q, x_outer, x_inner, noise, batch_size: int):
+    def one(qc):
+        t = _nmc_terms(_whitened_design(robot, sensors, force, offset, qc), x_outer, x_inner, noise)
+        return jnp.mean(t, -1), jnp.std(t, -1) / jnp.sqrt(t.shape[-1])
+
+    return _blocked(jax.vmap(one), q, batch_size)
+
+
+# =========================================================== public criteria
+def _prepare(draws, robot, sensors, q, loads, cov):
+    n = robot.n_joints
+    d = _draws(draws, n)
+    sens, names = _sensor_tuple(sensors)
+    qa = _candidates(q, n)
+    force, offset = _load_arrays(robot, loads)
+    c = posterior_covariance(d, cov)
+    return d, sens, names, jnp.asarray(qa), force, offset, c
+
+
+def _linear(kind, draws, robot, sensors, q, loads, cov, batch_size, task_h=None):
+    d, sens, _, qa, force, offset, c = _prepare(draws, robot, sensors, q, loads, cov)
+    ctx = _context(kind, d, c, task_h)
+    return np.asarray(_linear_scores(kind, robot, sens, force, offset, qa, ctx, int(batch_size)))
+
+
+def criterion_a(draws, robot, sensors, q, loads, *, cov=None, batch_size: int = 128):
+    r"""A-optimality: expected reduction of Σ_j Var(log k_j), shape (C, L).
+
+    .. math:: \overline{\operatorname{tr}\Sigma - \operatorname{tr}\Sigma'_s}
+              = \frac1S \sum_s \operatorname{tr}\big(\Sigma \tilde G_s^T
+              (I + \tilde G_s \Sigma \tilde G_s^T)^{-1} \tilde G_s \Sigma\big)
+
+    (Woodbury form of Σ' = (Σ⁻¹ + Gᵀ R⁻¹ G)⁻¹; G_s = −H diag(exp(−θ_s)), H of
+    seed 000 eq. 97). ``cov``: Σ (default: covariance of ``draws``).
+    """
+    return _linear("A", draws, robot, sensors, q, loads, cov, batch_size)
+
+
+def criterion_d(draws, robot, sensors, q, loads, *, cov=None, batch_size: int = 128):
+    r"""D-optimality / linearised EIG, shape (C, L) [nats].
+
+    .. math:: \frac1S \sum_s \tfrac12 \log\det\big(I + R^{-1/2} G_s \Sigma G_s^T R^{-1/2}\big)
+
+    the mutual information between θ and y of the linear-Gaussian model at draw s.
+    """
+    return _linear("D", draws, robot, sensors, q, loads, cov, batch_size)
+
+
+def criterion_worst(draws, robot, sensors, q, loads, *, cov=None, batch_size: int = 128):
+    r"""Worst-joint criterion: reduction of max_j Var(log k_j), shape (C, L).
+
+    .. math:: \frac1S \sum_s \big(\max_j \Sigma_{jj} - \max_j \Sigma'_{s,jj}\big)
+    """
+    return _linear("worst", draws, robot, sensors, q, loads, cov, batch_size)
+
+
+def _task_matrix(robot, task) -> np.ndarray:
+    """H_t = J_v(q_t) diag(J(q_t)ᵀ w_t), (3, n): δp_task = H_t x (seed 000 eq. 64-69)."""
+    if task is None:
+        raise ConfigurationError("criterion 'task' needs a task (a [task] table in the rig: q and wrench)")
+    qt = np.asarray(getattr(task, "q", None) if not isinstance(task, tuple) else task[0], dtype=np.float64)
+    wt = np.asarray(getattr(task, "wrench", None) if not isinstance(task, tuple) else task[1], dtype=np.float64)
+    if qt.shape != (robot.n_joints,) or wt.shape != (6,) or not (np.all(np.isfinite(qt)) and np.all(np.isfinite(wt))):
+        raise ConfigurationError(f"argument 'task': needs q ({robot.n_joints},) and wrench (6,), finite")
+    jac = np.asarray(jacobian_base(robot, qt))
+    return jac[:3] * (jac.T @ wt)[None, :]
+
+
+def criterion_task(draws, robot, sensors, q, loads, *, task=None, cov=None, batch_size: int = 128):
+    r"""Task criterion (after Klimchik & Pashkevich), shape (C, L) [m²].
+
+    Expected reduction of the predicted variance of the TCP deflection at the task
+    pose q_t under the task wrench w_t, δp = H_t x with H_t = J_v diag(Jᵀ w_t)
+    (seed 000 eq. 64-69), G_t = −H_t diag(x_s):
+
+    .. math:: \frac1S \sum_s \operatorname{tr}\big(G_{t} \Sigma \tilde G_s^T
+              (I + \tilde G_s \Sigma \tilde G_s^T)^{-1} \tilde G_s \Sigma G_{t}^T\big)
+
+    ``task``: a :class:`stiffbayes.campaign.rig.Task` (or a (q, wrench) tuple).
+    """
+    return _linear("task", draws, robot, sensors, q, loads, cov, batch_size, task_h=_task_matrix(robot, task))
+
+
+def criterion_eig(draws, robot, sensors, q, loads, *, n_outer: int = EIG_OUTER, n_inner: int = EIG_INNER, seed: int = 0, return_se: bool = False, batch_size: int = 16, cov=None):
+    r"""Nested Monte-Carlo EIG of the nonlinear model, shape (C, L) [nats].
+
+    .. math:: \widehat{\mathrm{EIG}} = \frac1N \sum_{n=1}^N \Big[\log p(y_n|\theta_n)
+              - \log \frac1M \sum_{m=1}^M p(y_n|\theta_m)\Big], \quad
+              y_n = H e^{-\theta_n} + \varepsilon_n
+
+    θ_n (N = ``n_outer``) and θ_m (M = ``n_inner``) resampled from two disjoint
+    parts of ``draws`` (split in proportion N : M; give many draws, e.g. all of a
+    posterior's, not a subset of 64),
+    ε ~ N(0, R); the same random numbers for every candidate (common random numbers,
+    so differences between candidates are less noisy). Biased upwards by O(1/M). With
+    ``return_se`` also returns the Monte-Carlo standard error (C, L). ``cov`` is
+    accepted for the common signature and ignored.
+    """
+    n = robot.n_joints
+    d = _draws(draws, n)
+    sens, _ = _sensor_tuple(sensors)
+    qa = jnp.asarray(_candidates(q, n))
+    force, offset = _load_arrays(robot, loads)
+    rng = np.random.default_rng(seed)
+    m_rows = sum(s.n_components for s in sens)
+    if d.shape[0] < 4:
+        raise ConfigurationError(f"argument 'draws': the nested MC EIG needs at least 4 draws, got {d.shape[0]}")
+    # disjoint outer and inner pools: an outer θ_n among its own inner samples would
+    # inflate p(y_n) and bias the estimate down
+    perm = rng.permutation(d.shape[0])
+    n_o = max(2, min(d.shape[0] // 2, round(d.shape[0] * n_outer / (n_outer + n_inner))))
+    pool_o, pool_i = d[perm[:n_o]], d[perm[n_o:]]
+    x_outer = np.exp(-pool_o[rng.integers(0, pool_o.shape[0], size=int(n_outer))])
+    x_inner = np.exp(-pool_i[rng.integers(0, pool_i.shape[0], size=int(n_inner))])
+    noise = rng.standard_normal((int(n_outer), m_rows))
+    mean, se = _eig_scores(robot, sens, force, offset, qa, jnp.asarray(x_outer), jnp.asarray(x_inner), jnp.asarray(noise), int(batch_size))
+    return (np.asarray(mean), np.asarray(se)) if return_se else np.asarray(mean)
+
+
+#: the criteria by name (same positional signature)
+CRITERIA: dict[str, Callable] = {
+    "A": criterion_a,
+    "D": criterion_d,
+    "eig": criterion_eig,
+    "worst": criterion_worst,
+    "task": criterion_task,
+}
+
+
+def get_criterion(name: str, *, rig=None, **context) -> Callable:
+    """The criterion ``name`` with its context bound (``task`` from ``rig`` for "task")."""
+    if name not in CRITERIA:
+        raise ConfigurationError(f"argument 'criterion': must be one of {', '.join(CRITERIA)}, got {name!r}")
+    if name == "task" and "task" not in context:
+        context["task"] = None if rig is None else rig.task
+    return functools.partial(CRITERIA[name], **context) if context else CRITERIA[name]
+
+
+def variance_reduction(draws, robot, sensors, q, loads, *, cov=None, batch_size: int = 128) -> np.ndarray:
+    r"""Expected reduction of each Var(log k_j), shape (C, L, n) (linearised, draw-averaged).
+
+    .. math:: \frac1S \sum_s \operatorname{diag}\big(\Sigma \tilde G_s^T
+              (I + \tilde G_s \Sigma \tilde G_s^T)^{-1} \tilde G_s \Sigma\big)
+
+    Summed over j it is criterion A.
+    """
+    d, sens, _, qa, force, offset, c = _prepare(draws, robot, sensors, q, loads, cov)
+    ctx = _context("A", d, c)
+    return np.asarray(_linear_scores("reduction", robot, sens, force, offset, qa, ctx, int(batch_size)))
+
+
+def linear_gaussian_eig(g, cov, r) -> np.ndarray:
+    r"""Exact EIG of y = G θ + ε, θ ~ N(μ, Σ), ε ~ N(0, R): ½ log det(I + R^{-1/2} G Σ Gᵀ R^{-1/2}).
+
+    ``g`` (..., M, n), ``cov`` (n, n), ``r`` (M, M) or (M,) variances. A test oracle.
+    """
+    g = np.asarray(g, dtype=np.float64)
+    r = np.asarray(r, dtype=np.float64)
+    r = np.diag(r) if r.ndim == 1 else r
+    w = np.linalg.cholesky(np.linalg.inv(r)).T  # w^T w = R^-1
+    gw = w @ g
+    m = g.shape[-2]
+    return 0.5 * np.linalg.slogdet(np.eye(m) + gw @ np.asarray(cov) @ np.swapaxes(gw, -1, -2))[1]
+
+
+def nested_mc_eig(forward: Callable, theta_outer, theta_inner, noise) -> tuple[float, float]:
+    r"""Nested Monte-Carlo EIG of y = forward(θ) + ε, ε ~ N(0, I) (whitened), and its MC error.
+
+    .. math:: \widehat{\mathrm{EIG}} = \frac1N\sum_n \Big[-\tfrac12|\varepsilon_n|^2
+              - \log\frac1M\sum_m e^{-\frac12|y_n - f(\theta_m)|^2}\Big]
+
+    (the Gaussian constants cancel). ``forward`` maps θ (n,) to (M,);
+    ``theta_outer`` (N, n), ``theta_inner`` (M, n) prior/posterior draws, ``noise``
+    (N, M) standard normal. Returns (estimate, standard error over the outer samples).
+    """
+    theta_outer = jnp.asarray(theta_outer, dtype=jnp.float64)
+    theta_inner = jnp.asarray(theta_inner, dtype=jnp.float64)
+    noise = jnp.asarray(noise, dtype=jnp.float64)
+    mu_o = jax.vmap(forward)(theta_outer)
+    mu_i = jax.vmap(forward)(theta_inner)
+    y = mu_o + noise
+    d2 = jnp.sum((y[:, None, :] - mu_i[None, :, :]) ** 2, -1)
+    log_marg = jax.scipy.special.logsumexp(-0.5 * d2, axis=1) - jnp.log(theta_inner.shape[0])
+    t = -0.5 * jnp.sum(noise**2, -1) - log_marg
+    return float(jnp.mean(t)), float(jnp.std(t) / jnp.sqrt(t.shape[0]))

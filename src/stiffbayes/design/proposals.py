@@ -1,0 +1,518 @@
+r"""Experiment design: which pose and which load to measure next (DESIGN §9).
+
+Candidates are joint configurations drawn uniformly inside the joint limits and kept
+only if they pass the safety envelope (:func:`stiffbayes.hardware.safety.pose_ok`), crossed
+with the rig's load cases. Each (pose, load) pair is scored by a *criterion*; every
+criterion has the same positional signature
+
+.. code-block:: python
+
+    criterion(draws, robot, sensors, q, loads, **context) -> scores   # (C, L), higher = better
+
+with ``draws`` (S, n) posterior draws of θ = log k, ``q`` (C, n) candidate poses and
+``loads`` a list of L load cases; keyword ``context`` (``cov``, ``task``, ...) has
+defaults (bind it with :func:`functools.partial` or :func:`get_criterion`).
+
+The criteria, their linear model and their batched evaluation are in
+:mod:`stiffbayes.design.criteria` (re-exported here).
+
+:func:`refine` polishes the best few candidates by gradient ascent through the
+differentiable kinematics (optimistix BFGS; q = lo + (hi − lo)·sigmoid(u) keeps every
+iterate inside the joint limits), re-checks them with ``pose_ok`` and discards any
+refined pose that leaves the envelope. :func:`next_experiment` returns a
+:class:`Proposal`; :func:`offline_design` is the classical batch D-optimal design
+(greedy + exchange, at the prior mean); :func:`unexcitable_joints` names the joints
+the rig cannot excite at all (reported, never silently ignored).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+
+from stiffbayes.design import criteria as _criteria
+from stiffbayes.design.criteria import (  # noqa: F401  (re-exported through __all__)
+    _LINEAR_KINDS,
+    CRITERIA,
+    EIG_INNER,
+    EIG_OUTER,
+    _candidates,
+    _Context,
+    _context,
+    _draws,
+    _eval_h,
+    _linear,
+    _load_arrays,
+    _sensor_tuple,
+    _task_matrix,
+    _whitened_design,
+    criterion_a,
+    criterion_d,
+    criterion_eig,
+    criterion_task,
+    criterion_worst,
+    design_matrices,
+    get_criterion,
+    linear_gaussian_eig,
+    nested_mc_eig,
+    posterior_covariance,
+    variance_reduction,
+)
+from stiffbayes.errors import ConfigurationError, SafetyError
+from stiffbayes.hardware.safety import describe_reasons, pose_ok
+
+__all__ = [
+    # the criteria (stiffbayes.design.criteria), re-exported
+    *(n for n in _criteria.__all__ if n not in ("EIG_OUTER", "EIG_INNER")),
+    "Proposal",
+    "OfflineDesign",
+    "candidate_poses",
+    "refine",
+    "refine_candidates",
+    "next_experiment",
+    "offline_design",
+    "unexcitable_joints",
+]
+
+
+# ================================================================ candidates
+def _bucket(n: int) -> int:
+    return max(1024, 1 << (int(n) - 1).bit_length())
+
+
+def candidate_poses(robot, envelope, n: int, *, seed: int = 0, max_tries: int | None = None) -> np.ndarray:
+    """``n`` joint configurations drawn uniformly inside the limits that pass the envelope.
+
+    Draws fixed-size batches (so that :func:`stiffbayes.hardware.safety.pose_ok` compiles
+    once), keeps the poses ``pose_ok`` accepts, and tops up until ``n`` have passed.
+
+    Parameters
+    ----------
+    robot : Robot
+    envelope : stiffbayes.hardware.safety.Envelope
+    n : number of candidates wanted (>= 1)
+    seed : seed of the NumPy generator
+    max_tries : give up after this many drawn poses (default max(100 n, 10^5))
+
+    Returns
+    -------
+    (n, n_joints) array [rad], every row accepted by ``pose_ok``.
+
+    Raises
+    ------
+    SafetyError
+        Fewer than ``n`` poses passed within ``max_tries``; the message gives the
+        acceptance rate and the checks that refused most.
+    """
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+        raise ConfigurationError(f"argument 'n': number of candidates must be a positive integer, got {n!r}")
+    n = int(n)
+    max_tries = max(100 * n, 100_000) if max_tries is None else int(max_tries)
+    rng = np.random.default_rng(seed)
+    lo, hi = np.asarray(robot.lower), np.asarray(robot.upper)
+    batch = _bucket(n)
+    kept, total, tried = [], 0, 0
+    reasons = np.zeros(32, dtype=np.int64)
+    while total < n and tried < max_tries:
+        q = rng.uniform(lo, hi, size=(batch, robot.n_joints))
+        mask, codes = pose_ok(robot, envelope, q)
+        mask, codes = np.asarray(mask), np.asarray(codes)
+        kept.append(q[mask])
+        total += int(mask.sum())
+        tried += batch
+        for bit in range(5):
+            reasons[bit] += int(np.sum((codes >> bit) & 1))
+    if total < n:
+        worst = [describe_reasons(1 << b)[0] for b in np.argsort(-reasons)[:2] if reasons[b] > 0]
+        raise SafetyError(
+            f"candidate_poses: only {total} of {tried} random poses pass the safety envelope, {n} needed "
+            f"(refused mostly by: {', '.join(worst) or 'none'}); widen the envelope or ask for fewer candidates"
+        )
+    return np.concatenate(kept)[:n]
+
+
+# ==================================================================== results
+@dataclasses.dataclass(frozen=True, eq=False)
+class Proposal:
+    """The next experiment (what :func:`next_experiment` returns).
+
+    Attributes
+    ----------
+    q : (n,) joint configuration [rad] (passes the safety envelope)
+    load : the load case to apply
+    load_index : its index in the rig's loads
+    load_name : its name in the rig
+    score : criterion value (higher = better; units of the criterion)
+    criterion : "A" | "D" | "eig" | "worst" | "task"
+    why : a short text: which joints it informs most, and what the rig cannot excite
+    variance_before : (n,) current Var(log k_j) (from the draws)
+    variance_reduction : (n,) expected reduction of each Var(log k_j) (linearised)
+    refined : whether gradient refinement improved on the best random candidate
+    n_candidates : number of (pose) candidates scored
+    unexcitable : joint indices (0-based) this rig cannot excite at all
+    """
+
+    q: np.ndarray
+    load: object
+    load_index: int
+    load_name: str
+    score: float
+    criterion: str
+    why: str
+    variance_before: np.ndarray
+    variance_reduction: np.ndarray
+    refined: bool
+    n_candidates: int
+    unexcitable: tuple
+
+    def to_dict(self) -> dict:
+        """A JSON-ready dict (q in rad and deg)."""
+        from stiffbayes.mechanics.loads import load_to_dict
+
+        return {
+            "q_rad": [float(v) for v in self.q],
+            "q_deg": [float(v) for v in np.rad2deg(self.q)],
+            "load_index": int(self.load_index),
+            "load_name": self.load_name,
+            "load": load_to_dict(self.load),
+            "score": float(self.score),
+            "criterion": self.criterion,
+            "why": self.why,
+            "variance_before": [float(v) for v in self.variance_before],
+            "variance_reduction": [float(v) for v in self.variance_reduction],
+            "refined": bool(self.refined),
+            "n_candidates": int(self.n_candidates),
+            "unexcitable_joints": [int(j) + 1 for j in self.unexcitable],  # 1-based joint numbers
+        }
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class OfflineDesign:
+    """A batch design fixed in advance (what :func:`offline_design` returns).
+
+    Attributes
+    ----------
+    q : (N, n) joint configurations [rad]
+    load_indices : (N,) indices into the rig's loads
+    loads : tuple of the N loads
+    log_det : log det of the final information matrix (prior precision included)
+    log_det_greedy : the same after the greedy phase, before exchanges
+    n_exchanges : number of exchange moves that improved the design
+    """
+
+    q: np.ndarray
+    load_indices: np.ndarray
+    loads: tuple
+    log_det: float
+    log_det_greedy: float
+    n_exchanges: int
+
+
+# ================================================================= refinement
+def _refine_solver():
+    """The optimistix minimiser of :func:`refine` (BFGS with a backtracking line search)."""
+    return optx.BFGS(rtol=1e-8, atol=1e-8)
+
+
+@eqx.filter_jit
+def _refine_kernel(kind: str, robot, sensors: tuple, force, offset, ctx: _Context, q0, load_idx, lo, hi, max_steps: int):
+    def score(qc, l):
+        h = _whitened_design(robot, sensors, force[l][None], offset[l][None], qc)  # (1, M, n)
+        return _eval_h(kind, h, ctx)[0]
+
+    def one(q_start, l, lo_c, hi_c):
+        width = hi_c - lo_c
+        p0 = jnp.clip((q_start - lo_c) / width, 1e-6, 1 - 1e-6)
+        u0 = jnp.log(p0) - jnp.log1p(-p0)
+        scale = jnp.abs(score(q_start, l)) + 1e-300
+
+        def objective(u, _):
+            return -score(lo_c + width * jax.nn.sigmoid(u), l) / scale
+
+        sol = optx.minimise(objective, _refine_solver(), u0, max_steps=max_steps, throw=False)
+        return lo_c + width * jax.nn.sigmoid(sol.value)
+
+    return jax.vmap(one)(q0, load_idx, lo, hi)
+
+
+def refine_candidates(kind: str, draws, robot, sensors, q0, loads, load_index, envelope, *, cov=None, task=None, radius: float = 0.3, max_steps: int = 40):
+    r"""Gradient refinement of candidates (C, n) each with its load (C,), through the kinematics.
+
+    Maximises the linearised criterion ``kind`` (``"eig"`` is refined through its
+    linearisation ``"D"``) over q in the box [max(lower + margin, q0 − radius),
+    min(upper − margin, q0 + radius)], reparametrised q = lo + (hi − lo) sigmoid(u)
+    so that every iterate stays inside the joint limits; optimistix BFGS on
+    −score / |score(q0)|. Every refined pose is re-checked with ``pose_ok``; one that
+    fails the envelope is replaced by its starting pose.
+
+    Returns
+    -------
+    q : (C, n) refined poses (or the starting ones), ok : (C,) bool — True where the
+    refined pose passed the envelope.
+    """
+    lin_kind = "D" if kind == "eig" else kind
+    if lin_kind not in _LINEAR_KINDS:
+        raise ConfigurationError(f"argument 'criterion': must be one of {', '.join(CRITERIA)}, got {kind!r}")
+    n = robot.n_joints
+    d = _draws(draws, n)
+    sens, _ = _sensor_tuple(sensors)
+    q0 = _candidates(q0, n)
+    force, offset = _load_arrays(robot, loads)
+    c = posterior_covariance(d, cov)
+    ctx = _context(lin_kind, d, c, _task_matrix(robot, task) if lin_kind == "task" else None)
+    margin = float(envelope.joint_margin) + 1e-9
+    lo = np.maximum(np.asarray(robot.lower) + margin, q0 - radius)
+    hi = np.minimum(np.asarray(robot.upper) - margin, q0 + radius)
+    lo, hi = np.minimum(lo, q0), np.maximum(hi, q0)
+    hi = np.maximum(hi, lo + 1e-9)
+    li = jnp.asarray(np.asarray(load_index, dtype=np.int32).reshape(-1))
+    q_ref = np.asarray(_refine_kernel(lin_kind, robot, sens, force, offset, ctx, jnp.asarray(q0), li, jnp.asarray(lo), jnp.asarray(hi), int(max_steps)))
+    ok = np.all(np.isfinite(q_ref), axis=1)
+    q_ref = np.where(ok[:, None], q_ref, q0)
+    mask, _ = pose_ok(robot, envelope, q_ref)
+    ok &= np.asarray(mask)
+    return np.where(ok[:, None], q_ref, q0), ok
+
+
+#: the public name of :func:`refine_candidates`
+refine = refine_candidates
+
+
+# ============================================================ next experiment
+def _why(kind, score, var_before, red, unexcitable, load_name) -> str:
+    """One line: the score, the (up to 3) joints whose Var(log k) shrinks most, the blind ones."""
+    frac = np.where(var_before > 0, red / np.where(var_before > 0, var_before, 1.0), 0.0)
+    order = [int(j) for j in np.argsort(-red) if red[j] > 0.01 * max(float(red.max()), 1e-300)][:3]
+    units = {"A": "", "D": " nats", "eig": " nats", "worst": "", "task": " m^2"}[kind]
+    parts = [f"criterion {kind} = {score:.4g}{units} with load {load_name!r}"]
+    if order:
+        parts.append("informs most " + ", ".join(f"joint {j + 1} (Var(log k) {var_before[j]:.3g} -> {var_before[j] - red[j]:.3g}, -{100 * frac[j]:.0f}%)" for j in order))
+    else:
+        parts.append("informs no joint noticeably")
+    if unexcitable:
+        parts.append("the rig cannot excite joint(s) " + ", ".join(str(j + 1) for j in unexcitable) + " at all (their variance stays the prior's)")
+    return "; ".join(parts)
+
+
+@functools.lru_cache(maxsize=16)
+def _unexcitable_cached(rig, n_samples: int, seed: int, rtol: float) -> tuple:
+    q = candidate_poses(rig.robot, rig.envelope, n_samples, seed=seed)
+    h = design_matrices(rig.robot, rig.sensors, q, list(rig.loads), whiten=False)  # (C, L, M, n)
+    n = rig.robot.n_joints
+    total = np.zeros(n)
+    row = 0
+    for sensor in _sensor_tuple(rig.sensors)[0]:  # the rule of sensors.blind_joints
+        block = h[:, :, row : row + sensor.n_components, :].reshape(-1, n)
+        row += sensor.n_components
+        col = np.linalg.norm(block, axis=0)
+        if col.max() > 0:
+            total += (col / col.max()) ** 2
+    return tuple(int(j) for j in np.flatnonzero(np.sqrt(total) <= rtol))
+
+
+def unexcitable_joints(rig, *, n_samples: int = 256, seed: int = 0, rtol: float = 1e-9) -> tuple:
+    """Joints (0-based) that no load and no sensor of the rig can excite, at any safe pose.
+
+    Stacks the design matrices H of every load at ``n_samples`` safe poses
+    (:func:`candidate_poses`) and applies the rule of
+    :func:`stiffbayes.mechanics.sensors.blind_joints` (each sensor's block scaled by its largest
+    column norm; joint j is blind when its scaled column norm is <= ``rtol``), e.g.
+    UR5 joint 1 (index 0) when the rig only hangs masses (a vertical force has no
+    moment about the vertical axis of joint 1). Their stiffness cannot be identified
+    with this rig; the design reports them (:attr:`Proposal.unexcitable`, ``why``).
+    Cached per rig.
+    """
+    return _unexcitable_cached(rig, int(n_samples), int(seed), float(rtol))
+
+
+def next_experiment(
+    posterior_or_draws,
+    rig,
+    *,
+    criterion: str = "A",
+    n_candidates: int = 2000,
+    n_draws: int = 64,
+    seed: int = 0,
+    refine: bool = True,
+    n_refine: int = 4,
+    candidates=None,
+    batch_size: int = 128,
+    eig_samples: tuple = (EIG_OUTER, EIG_INNER),
+) -> Proposal:
+    """Propose the next (pose, load) for a rig given the current posterior.
+
+    Parameters
+    ----------
+    posterior_or_draws : a Posterior (``log_k_draws()``) or an (S, n) array of log-k draws
+    rig : stiffbayes.campaign.rig.Rig
+    criterion : "A" | "D" | "eig" | "worst" | "task" (module docstring)
+    n_candidates : number of random safe poses (each crossed with every load)
+    n_draws : draws the linearised criteria average over (a random subset; Σ uses all)
+    seed : seed of the candidates and of the draw subset
+    refine : polish the best ``n_refine`` (pose, load) pairs by gradient (:func:`refine`)
+    candidates : (C, n) poses to use instead of random ones (those failing the
+        envelope are dropped)
+    eig_samples : (outer, inner) sizes of the nested MC of criterion "eig"
+
+    Returns
+    -------
+    Proposal — every proposed pose passes :func:`stiffbayes.hardware.safety.pose_ok`.
+    """
+    robot = rig.robot
+    n = robot.n_joints
+    if criterion not in CRITERIA:
+        raise ConfigurationError(f"argument 'criterion': must be one of {', '.join(CRITERIA)}, got {criterion!r}")
+    draws = _draws(posterior_or_draws, n, "posterior_or_draws")
+    cov = posterior_covariance(draws) if draws.shape[0] > 1 else None
+    if cov is None:
+        raise ConfigurationError("argument 'posterior_or_draws': needs at least two draws (a covariance)")
+    rng = np.random.default_rng(seed)
+    sub = draws if draws.shape[0] <= n_draws else draws[rng.choice(draws.shape[0], int(n_draws), replace=False)]
+    if candidates is None:
+        q = candidate_poses(robot, rig.envelope, int(n_candidates), seed=seed)
+    else:
+        q = _candidates(candidates, n)
+        mask, _ = pose_ok(robot, rig.envelope, q)
+        q = q[np.asarray(mask)]
+        if q.shape[0] == 0:
+            raise SafetyError("argument 'candidates': no candidate pose passes the safety envelope")
+    loads = list(rig.loads)
+    task = rig.task
+    if criterion == "task":
+        _task_matrix(robot, task)  # refuse early without a task
+    if criterion == "eig":
+        scores = criterion_eig(draws, robot, rig.sensors, q, loads, n_outer=eig_samples[0], n_inner=eig_samples[1], seed=seed)
+    else:
+        scores = _linear(criterion, sub, robot, rig.sensors, q, loads, cov, batch_size, _task_matrix(robot, task) if criterion == "task" else None)
+    flat = np.argsort(-scores, axis=None)
+    best_c, best_l = np.unravel_index(flat[0], scores.shape)
+    q_best, l_best, s_best, refined = q[best_c], int(best_l), float(scores[best_c, best_l]), False
+    if refine and n_refine > 0:
+        top = flat[: int(n_refine)]
+        tc, tl = np.unravel_index(top, scores.shape)
+        q_ref, ok = refine_candidates(criterion, sub, robot, rig.sensors, q[tc], loads, tl, rig.envelope, cov=cov, task=task)
+        if np.any(ok):
+            idx = np.flatnonzero(ok)
+            for i in idx:  # a few (≤ n_refine) re-scorings with the true criterion
+                qi, li = q_ref[i][None], [loads[int(tl[i])]]
+                if criterion == "eig":
+                    s = float(criterion_eig(draws, robot, rig.sensors, qi, li, n_outer=eig_samples[0], n_inner=eig_samples[1], seed=seed)[0, 0])
+                else:
+                    s = float(_linear(criterion, sub, robot, rig.sensors, qi, li, cov, 1, _task_matrix(robot, task) if criterion == "task" else None)[0, 0])
+                if s > s_best:
+                    q_best, l_best, s_best, refined = q_ref[i], int(tl[i]), s, True
+    mask, codes = pose_ok(robot, rig.envelope, q_best[None])
+    if not bool(np.asarray(mask)[0]):  # pragma: no cover - candidates and refined poses are checked
+        raise SafetyError(f"next_experiment: the proposed pose fails the envelope ({describe_reasons(int(np.asarray(codes)[0]))})")
+    red = variance_reduction(sub, robot, rig.sensors, q_best[None], [loads[l_best]], cov=cov)[0, 0]
+    unexc = unexcitable_joints(rig)
+    var_before = np.diag(cov).copy()
+    name = rig.load_names[l_best]
+    return Proposal(
+        q=np.asarray(q_best, dtype=np.float64),
+        load=loads[l_best],
+        load_index=l_best,
+        load_name=name,
+        score=s_best,
+        criterion=criterion,
+        why=_why(criterion, s_best, var_before, red, unexc, name),
+        variance_before=var_before,
+        variance_reduction=red,
+        refined=refined,
+        n_candidates=int(q.shape[0]),
+        unexcitable=unexc,
+    )
+
+
+# ============================================================ offline design
+def _prior_moments(robot, prior) -> tuple[np.ndarray, np.ndarray]:
+    n = robot.n_joints
+    if prior is None:
+        from stiffbayes.inference.priors import default_prior
+
+        prior = default_prior(robot)
+    if hasattr(prior, "log_k_mean") and hasattr(prior, "log_k_sd"):
+        mean, sd = np.asarray(prior.log_k_mean, dtype=np.float64), np.asarray(prior.log_k_sd, dtype=np.float64)
+        cov = np.diag(np.broadcast_to(sd, (n,)) ** 2)
+    elif isinstance(prior, tuple) and len(prior) == 2:
+        mean = np.asarray(prior[0], dtype=np.float64)
+        sd = np.asarray(prior[1], dtype=np.float64)
+        cov = sd if sd.ndim == 2 else np.diag(np.broadcast_to(sd, (n,)) ** 2)
+    else:
+        d = _draws(prior, n, "prior")
+        mean, cov = d.mean(axis=0), posterior_covariance(d)
+    if mean.shape != (n,) or cov.shape != (n, n) or not (np.all(np.isfinite(mean)) and np.all(np.isfinite(cov))):
+        raise ConfigurationError(f"argument 'prior': expected {n} log-k means and sds (or a Prior, or (S, {n}) draws)")
+    return mean, cov
+
+
+def offline_design(robot, rig, n: int, prior=None, *, n_candidates: int = 2000, seed: int = 0, exchange: bool = True, max_passes: int = 10) -> OfflineDesign:
+    r"""The classical batch D-optimal design at the prior mean (greedy, then exchange).
+
+    With G_c = −R^{-1/2} H_c diag(exp(−θ₀)) linearised at the prior mean θ₀ (seed 000
+    eq. 97) and the information matrix of a design ξ
+
+    .. math:: M(\xi) = \Sigma_0^{-1} + \sum_{c \in \xi} G_c^T G_c
+
+    (the prior precision Σ₀⁻¹ keeps it regular when a joint is not excited: Bayesian
+    D-optimality), the greedy phase adds the (pose, load) pair that most increases
+    log det M, N times (repeats allowed); the exchange phase (Fedorov) then replaces
+    any point by a better candidate while log det M increases.
+
+    Parameters
+    ----------
+    robot : Robot (the rig's robot unless you want another model of it)
+    rig : stiffbayes.campaign.rig.Rig — sensors, loads and envelope
+    n : number of experiments N
+    prior : a stiffbayes.inference.priors.Prior, (mean, sd) of log k, (S, n) draws, or None
+        (the robot's default prior)
+    """
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+        raise ConfigurationError(f"argument 'n': number of experiments must be a positive integer, got {n!r}")
+    mean, cov0 = _prior_moments(robot, prior)
+    q = candidate_poses(robot, rig.envelope, int(n_candidates), seed=seed)
+    h = design_matrices(robot, rig.sensors, q, list(rig.loads))  # (C, L, M, nj) whitened
+    g = h * np.exp(-mean)[None, None, None, :]
+    c_count, l_count = g.shape[:2]
+    g = g.reshape(c_count * l_count, g.shape[2], g.shape[3])
+    info = np.einsum("kai,kaj->kij", g, g)  # G^T G per candidate
+    m0 = np.linalg.inv(cov0)
+    chosen: list[int] = []
+    m = m0.copy()
+    for _ in range(int(n)):
+        ld = np.linalg.slogdet(m[None] + info)[1]
+        k = int(np.argmax(ld))
+        chosen.append(k)
+        m = m + info[k]
+    ld_greedy = float(np.linalg.slogdet(m)[1])
+    swaps = 0
+    if exchange:
+        for _ in range(int(max_passes)):
+            improved = False
+            for i in range(len(chosen)):
+                m_minus = m - info[chosen[i]]
+                ld = np.linalg.slogdet(m_minus[None] + info)[1]
+                k = int(np.argmax(ld))
+                if ld[k] > np.linalg.slogdet(m)[1] + 1e-10:
+                    chosen[i] = k
+                    m = m_minus + info[k]
+                    swaps += 1
+                    improved = True
+            if not improved:
+                break
+    chosen_arr = np.asarray(chosen)
+    ci, li = np.divmod(chosen_arr, l_count)
+    return OfflineDesign(
+        q=q[ci],
+        load_indices=li.astype(np.int64),
+        loads=tuple(rig.loads[int(l)] for l in li),
+        log_det=float(np.linalg.slogdet(m)[1]),
+        log_det_greedy=ld_greedy,
+        n_exchanges=swaps,
+    )
