@@ -15,8 +15,10 @@ import pytest
 
 import stiffbayes  # noqa: F401  (float64)
 from stiffbayes.campaign import loop as C
+from stiffbayes.campaign.export import export_table
 from stiffbayes.campaign.rig import rig_from_dict
-from stiffbayes.campaign.store import CampaignStore, StoreError, export_table, integrity_check
+from stiffbayes.campaign.store import CampaignStore, integrity_check
+from stiffbayes.campaign.store_schema import StoreError
 from stiffbayes.errors import ConfigurationError, HardwareError, SafetyError
 
 # two sensors, so that an experiment has two reading transactions (a kill can fall between)

@@ -25,7 +25,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from stiffbayes.campaign.store import CampaignStore, export_table, integrity_check
+from stiffbayes.campaign.export import export_table
+from stiffbayes.campaign.store import CampaignStore, integrity_check
 
 CONFIG = """
 store = "kill.db"

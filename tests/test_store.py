@@ -9,7 +9,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from stiffbayes.campaign.store import CampaignStore, StoreError, export_table, integrity_check
+from stiffbayes.campaign.export import export_table
+from stiffbayes.campaign.store import CampaignStore, integrity_check
+from stiffbayes.campaign.store_schema import StoreError
 from stiffbayes.data import table as sb_data
 from stiffbayes.errors import StiffbayesError
 from stiffbayes.kinematics.robots import load_robot
@@ -256,7 +258,7 @@ def test_errors_name_the_path(tmp_path):
 # ---------------------------------------------------------------- session lock
 _HOLD = """
 import sys, time
-from stiffbayes.campaign.store import session_lock
+from stiffbayes.campaign.store_lock import session_lock
 with session_lock(sys.argv[1]):
     print("held", flush=True)
     time.sleep(600)
@@ -277,7 +279,7 @@ def _other_process_refused(store_path) -> bool:
     import subprocess
     import sys
 
-    code = ("import sys\nfrom stiffbayes.campaign.store import session_lock, StoreError\n"
+    code = ("import sys\nfrom stiffbayes.campaign.store_lock import session_lock\nfrom stiffbayes.campaign.store_schema import StoreError\n"
             "try:\n    with session_lock(sys.argv[1]): pass\nexcept StoreError as e:\n    print(e); sys.exit(3)\n")
     out = subprocess.run([sys.executable, "-c", code, str(store_path)], capture_output=True, text=True, timeout=120)
     return out.returncode == 3 and "another campaign session" in out.stdout
@@ -286,7 +288,7 @@ def _other_process_refused(store_path) -> bool:
 def test_session_lock_one_process_at_a_time_released_by_death(tmp_path):
     import signal
 
-    from stiffbayes.campaign.store import lock_path, session_lock
+    from stiffbayes.campaign.store_lock import lock_path, session_lock
 
     path = tmp_path / "c.db"
     proc = _holder(path)

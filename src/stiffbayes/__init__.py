@@ -99,7 +99,7 @@ _LAZY = {
     "unexcitable_joints": "design.proposals",
     "CRITERIA": "design.proposals",
     "CampaignStore": "campaign.store",
-    "export_table": "campaign.store",
+    "export_table": "campaign.export",
     # inference and posteriors
     "fit": "inference.fits",
     "laplace_start": "inference.fits",

@@ -258,7 +258,7 @@ def run_campaign(config, store_path=None, *, armed: bool = False, confirm=None, 
     :class:`MeasurementInterrupted`) pauses the campaign with a message, waits for the
     controller (or the operator), reconnects and resumes it from the store.
     """
-    from stiffbayes.campaign.store import session_lock
+    from stiffbayes.campaign.store_lock import session_lock
 
     cfg = _campaign.as_campaign_config(config)
     hw = HardwareConfig.from_rig(cfg.rig)
@@ -281,7 +281,9 @@ def resume_campaign(store_path, *, armed: bool = False, confirm=None, prompt=Non
                     max_experiments: int | None = None, max_recoveries: int | None = None):
     """:func:`stiffbayes.campaign.loop.resume_campaign` on the hardware the store's rig names,
     with the same confirmation and fault recovery as :func:`run_campaign`."""
-    from stiffbayes.campaign.store import CampaignStore, StoreError, session_lock
+    from stiffbayes.campaign.store import CampaignStore
+    from stiffbayes.campaign.store_lock import session_lock
+    from stiffbayes.campaign.store_schema import StoreError
 
     p = Path(store_path)
     if not p.is_file():

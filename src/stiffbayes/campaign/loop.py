@@ -581,7 +581,8 @@ def run_campaign(
     -------
     CampaignResult
     """
-    from stiffbayes.campaign.store import CampaignStore, StoreError
+    from stiffbayes.campaign.store import CampaignStore
+    from stiffbayes.campaign.store_schema import StoreError
 
     config = as_campaign_config(config_or_rig)
     cs = config.settings.replace(strategy=strategy, criterion=criterion, target=target, max_experiments=max_experiments, seed=seed, **settings)
@@ -619,7 +620,8 @@ def resume_campaign(store_path, *, backends: Backends | None = None, armed: bool
 
     ``max_experiments`` may raise the stored budget.
     """
-    from stiffbayes.campaign.store import CampaignStore, StoreError
+    from stiffbayes.campaign.store import CampaignStore
+    from stiffbayes.campaign.store_schema import StoreError
 
     p = Path(store_path)
     if not p.is_file():

@@ -6,145 +6,55 @@ one transaction, committed before the method returns, on a database in WAL mode
 with ``synchronous=FULL``, so a campaign killed at any point (SIGKILL, power loss)
 loses no reading it has recorded and resumes from the file.
 
-Tables
-------
-``campaign``   one row: config (JSON), robot (reference as written: a built-in name
-               or a path), sensors (JSON: the sidecar tables of DESIGN §7), rig
-               (JSON), created, updated, status (``running`` | ``finished`` |
-               ``stopped`` | ``failed``).
-``experiment`` one row per planned experiment: idx, q (JSON, rad), load (JSON, the
-               sidecar table of :func:`stiffbayes.mechanics.loads.load_to_dict`), load_index,
-               wrench (JSON [f; m], N and Nm, base frame), status (``planned`` |
-               ``measured`` | ``failed`` | ``refused``), reason, criterion, score,
-               planned_at, updated_at, measured_at.
-``reading``    one row per scalar reading: experiment, sensor, component, unloaded,
-               loaded, value = loaded - unloaded (SI), sigma (NULL when unknown),
-               good (0/1), recorded_at.
-``refusal``    every motion the safety layer refused: experiment (or NULL), q, load,
-               reason, at.
-``fit``        step, method, summary (JSON), posterior (netCDF bytes or NULL),
-               posterior_path (or NULL), created.
+The file's tables and the encoding of values into them are
+:mod:`stiffbayes.campaign.store_schema`.
 
 The measurement table (DESIGN §7) is :meth:`CampaignStore.readings_table`: the good
-readings of measured experiments, with the sidecar as a dict; :func:`export_table`
-writes it as CSV/Parquet plus ``data.toml``.
+readings of measured experiments, with the sidecar as a dict;
+:func:`stiffbayes.campaign.export.export_table` writes it as CSV/Parquet plus ``data.toml``.
 
 One campaign session (a run or a resume) at a time: :meth:`CampaignStore.session`
-holds an exclusive ``flock`` on the sidecar ``<store>.lock`` for the session's life,
-so a second ``campaign run``/``resume`` on the same store (which would command the
-robot from two processes) is refused with the first one's pid. The kernel drops the
-lock when its holder dies, however it dies, so a killed campaign resumes at once.
+holds the store's session lock (:func:`stiffbayes.campaign.store_lock.session_lock`).
 Readers (``export``, ``report``, ``summary``) do not take it.
 
 Errors a user can cause (a file that is not a store, a store written by a newer
 stiffbayes, a locked database, a store in use by another session, an unknown
-experiment) raise :class:`StoreError`, a
+experiment) raise :class:`~stiffbayes.campaign.store_schema.StoreError`, a
 :class:`~stiffbayes.errors.DataError`, whose one-line message names the path.
 """
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
-import datetime as _dt
 import json
-import math
-import os
 import sqlite3
 from pathlib import Path
-
-try:
-    import fcntl
-except ImportError:  # not POSIX: no session lock
-    fcntl = None
 
 import numpy as np
 import pandas as pd
 
-from stiffbayes.errors import DataError
+from stiffbayes.campaign.store_lock import session_lock
+from stiffbayes.campaign.store_schema import (
+    _SCHEMA,
+    APPLICATION_ID,
+    CAMPAIGN_STATUSES,
+    EXPERIMENT_STATUSES,
+    SCHEMA_VERSION,
+    WRENCH_COLUMNS,
+    StoreError,
+    _dumps,
+    _load_dict,
+    _now,
+    _robot_ref,
+    _sensor_dicts,
+    _vector,
+)
 
 __all__ = [
     "CampaignStore",
-    "StoreError",
     "ResumeState",
-    "SCHEMA_VERSION",
-    "EXPERIMENT_STATUSES",
     "integrity_check",
-    "export_table",
-    "WRENCH_COLUMNS",
 ]
-
-#: schema version written to ``PRAGMA user_version``
-SCHEMA_VERSION = 1
-#: ``PRAGMA application_id`` of a stiffbayes store ("SBST")
-APPLICATION_ID = 0x53425354
-EXPERIMENT_STATUSES = ("planned", "measured", "failed", "refused")
-CAMPAIGN_STATUSES = ("running", "finished", "stopped", "failed")
-#: the wrench columns of the measurement table (DESIGN §7)
-WRENCH_COLUMNS = ("fx_N", "fy_N", "fz_N", "mx_Nm", "my_Nm", "mz_Nm")
-
-_SCHEMA = """
-CREATE TABLE campaign (
-    id INTEGER PRIMARY KEY CHECK (id = 1),
-    config TEXT NOT NULL,
-    robot TEXT NOT NULL,
-    n_joints INTEGER NOT NULL,
-    sensors TEXT NOT NULL,
-    rig TEXT,
-    created TEXT NOT NULL,
-    updated TEXT NOT NULL,
-    status TEXT NOT NULL CHECK (status IN ('running', 'finished', 'stopped', 'failed'))
-);
-CREATE TABLE experiment (
-    idx INTEGER PRIMARY KEY,
-    q TEXT NOT NULL,
-    load TEXT,
-    load_index INTEGER,
-    wrench TEXT,
-    status TEXT NOT NULL CHECK (status IN ('planned', 'measured', 'failed', 'refused')),
-    reason TEXT,
-    criterion TEXT,
-    score REAL,
-    planned_at TEXT NOT NULL,
-    updated_at TEXT NOT NULL,
-    measured_at TEXT
-);
-CREATE TABLE reading (
-    id INTEGER PRIMARY KEY AUTOINCREMENT,
-    experiment INTEGER NOT NULL REFERENCES experiment(idx),
-    sensor TEXT NOT NULL,
-    component INTEGER NOT NULL,
-    unloaded REAL NOT NULL,
-    loaded REAL NOT NULL,
-    value REAL NOT NULL,
-    sigma REAL,
-    good INTEGER NOT NULL CHECK (good IN (0, 1)),
-    recorded_at TEXT NOT NULL
-);
-CREATE INDEX reading_experiment ON reading(experiment);
-CREATE TABLE refusal (
-    id INTEGER PRIMARY KEY AUTOINCREMENT,
-    experiment INTEGER,
-    q TEXT,
-    load TEXT,
-    reason TEXT NOT NULL,
-    at TEXT NOT NULL
-);
-CREATE TABLE fit (
-    step INTEGER NOT NULL,
-    method TEXT NOT NULL,
-    summary TEXT NOT NULL,
-    posterior BLOB,
-    posterior_path TEXT,
-    n_experiments INTEGER,
-    created TEXT NOT NULL,
-    PRIMARY KEY (step, method)
-);
-"""
-
-
-class StoreError(DataError):
-    """The campaign store cannot be used (not a store, newer schema, locked, bad call)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -174,91 +84,6 @@ class ResumeState:
     n_readings: int
     last_fit_step: int | None
     config: dict
-
-
-def _now() -> str:
-    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="microseconds")
-
-
-def _jsonable(obj):
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if hasattr(obj, "tolist") and not isinstance(obj, (str, bytes)):
-        return _jsonable(obj.tolist())
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    if isinstance(obj, Path):
-        return str(obj)
-    return obj
-
-
-def _dumps(obj) -> str:
-    try:
-        return json.dumps(_jsonable(obj), allow_nan=False)
-    except (TypeError, ValueError) as exc:
-        raise StoreError(f"cannot store value as JSON ({exc})") from None
-
-
-def _vector(x, name: str, *, n: int | None = None) -> list[float]:
-    try:
-        arr = np.asarray(x, dtype=np.float64).reshape(-1)
-    except (TypeError, ValueError):
-        raise StoreError(f"argument {name!r}: not a numeric vector") from None
-    if n is not None and arr.size != n:
-        raise StoreError(f"argument {name!r}: expected {n} values, got {arr.size}")
-    if not np.all(np.isfinite(arr)):
-        raise StoreError(f"argument {name!r}: non-finite value")
-    return [float(v) for v in arr]
-
-
-def _load_dict(load):
-    if load is None or isinstance(load, dict):
-        return load
-    from stiffbayes.mechanics.loads import load_to_dict
-
-    return load_to_dict(load)
-
-
-def _sensor_dicts(sensors) -> dict:
-    """Sensors as sidecar tables (DESIGN §7): dicts pass through, objects are converted."""
-    if not isinstance(sensors, dict) or not sensors:
-        raise StoreError("argument 'sensors': expected a non-empty dict name -> sensor")
-    out = {}
-    for name, s in sensors.items():
-        if isinstance(s, dict):
-            out[str(name)] = dict(s)
-            continue
-        from stiffbayes.mechanics import sensors as _sensors
-
-        to_dict = getattr(_sensors, "sensor_to_dict", None)
-        if to_dict is None:
-            raise StoreError(f"argument 'sensors': cannot serialise sensor {name!r} (no sensors.sensor_to_dict)")
-        out[str(name)] = to_dict(s)
-    return out
-
-
-def _robot_ref(robot) -> tuple[str, int | None]:
-    if isinstance(robot, (str, Path)):
-        p = Path(robot)
-        if p.suffix == ".toml" or p.exists():
-            return str(p.resolve()), None  # paths are stored absolute (the sidecar resolves them)
-        return str(robot), None
-    name = getattr(robot, "name", None)
-    n = getattr(robot, "n_joints", None)
-    if name is None or n is None:
-        raise StoreError("argument 'robot': expected a robot reference (name or path) or a Robot")
-    source = getattr(robot, "source", "")
-    # a robot loaded from a file keeps its path in ``source`` only for custom files;
-    # the built-in ones are referenced by name
-    from stiffbayes.kinematics.robots import list_robots
-
-    if name in list_robots():
-        return name, int(n)
-    if source and Path(str(source)).suffix == ".toml" and Path(str(source)).exists():
-        return str(source), int(n)
-    raise StoreError(f"argument 'robot': robot {name!r} is not built in; pass its TOML path as 'robot'")
 
 
 class CampaignStore:
@@ -766,64 +591,6 @@ class CampaignStore:
         return [r[0] for r in self._read("PRAGMA integrity_check", what="checking integrity")]
 
 
-_SESSIONS: dict[str, int] = {}  # lock files this process holds -> nesting depth
-
-
-def lock_path(store_path) -> Path:
-    """The sidecar file whose ``flock`` marks a running session: ``<store>.lock``."""
-    p = Path(store_path)
-    return p.with_name(p.name + ".lock")
-
-
-@contextlib.contextmanager
-def session_lock(store_path):
-    """Hold the store's session lock (exclusive, non-blocking) for a run or a resume.
-
-    Re-entrant within a process (the hardware driver holds it across its pauses and
-    the resumes it makes). The file keeps the holder's pid while it is held.
-
-    Raises
-    ------
-    StoreError
-        Another process holds it: its pid is in the message.
-    """
-    path = lock_path(store_path)
-    key = os.path.realpath(path)
-    if fcntl is None or key in _SESSIONS:
-        _SESSIONS[key] = _SESSIONS.get(key, 0) + 1
-        try:
-            yield path
-        finally:
-            _SESSIONS[key] -= 1
-            if not _SESSIONS[key]:
-                del _SESSIONS[key]
-        return
-    try:
-        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
-    except OSError as exc:
-        raise StoreError(f"{path}: cannot open the session lock ({exc.strerror})") from None
-    try:
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            holder = os.pread(fd, 64, 0).decode("ascii", "replace").strip() or "unknown"
-            raise StoreError(
-                f"{store_path}: another campaign session (pid {holder}) is running on this store; "
-                "wait for it to finish or stop it, then resume"
-            ) from None
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, f"{os.getpid()}\n".encode("ascii"), 0)
-        _SESSIONS[key] = 1
-        try:
-            yield path
-        finally:
-            del _SESSIONS[key]
-            os.ftruncate(fd, 0)
-            fcntl.flock(fd, fcntl.LOCK_UN)
-    finally:
-        os.close(fd)
-
-
 def integrity_check(path) -> tuple[bool, list[str]]:
     """Run ``PRAGMA integrity_check`` on a store file; returns (ok, messages).
 
@@ -846,34 +613,3 @@ def integrity_check(path) -> tuple[bool, list[str]]:
     msgs += [f"foreign key violation in table {r[0]} row {r[1]}" for r in fk]
     return msgs == ["ok"], msgs
 
-
-def export_table(store_path, out) -> tuple[Path, Path]:
-    """Write a store's measurement table (CSV or Parquet by suffix) and its sidecar.
-
-    Parameters
-    ----------
-    store_path : the campaign store
-    out : the table path (``.csv`` or ``.parquet``); the sidecar TOML goes beside it
-        (``data.csv`` -> ``data.toml``, :func:`stiffbayes.data.table.sidecar_path`).
-
-    Written by :func:`stiffbayes.data.table.write_table` (validated, atomic). The ``sigma``
-    column is left out when no reading has one. Returns (table path, sidecar path).
-    """
-    from stiffbayes.data import table as _data
-    from stiffbayes.kinematics.robots import load_robot
-    from stiffbayes.mechanics.loads import load_from_dict
-    from stiffbayes.mechanics.sensors import sensor_from_dict
-
-    where = str(store_path)
-    with CampaignStore(store_path, create=False) as store:
-        frame, sidecar = store.readings_table()
-    if frame["sigma"].isna().all():
-        frame = frame.drop(columns=["sigma"])
-    robot = load_robot(sidecar["robot"])
-    sensors = {
-        name: sensor_from_dict(table, n_joints=robot.n_joints, where=f"{where}: campaign sensor {name!r}")
-        for name, table in sidecar["sensors"].items()
-    }
-    loads = {name: load_from_dict(table, where=f"{where}: {name}") for name, table in sidecar.get("loads", {}).items()}
-    meta = _data.Meta(robot=robot, robot_ref=sidecar["robot"], sensors=sensors, loads=loads, source=None)
-    return _data.write_table(_data.Dataset(frame=frame.reset_index(drop=True), meta=meta), out)

@@ -99,7 +99,7 @@ def resume_cmd(
 ) -> None:
     """Resume a killed or stopped campaign from its store (no completed reading is lost)."""
     from stiffbayes.campaign.hardware_session import resume_campaign
-    from stiffbayes.campaign.store import StoreError
+    from stiffbayes.campaign.store_schema import StoreError
 
     if not store.is_file():
         raise StoreError(f"{store}: store file not found")
@@ -117,7 +117,7 @@ def export_cmd(
     out: Path = typer.Option(..., "--out", help="table to write (.csv or .parquet); the sidecar .toml goes beside it"),
 ) -> None:
     """Export the measurement table (DESIGN §7) of a store, with its sidecar."""
-    from stiffbayes.campaign.store import export_table
+    from stiffbayes.campaign.export import export_table
 
     table, side = export_table(store, out)
     typer.echo(f"wrote {table} and {side}")
