@@ -16,6 +16,7 @@ import pytest
 import stiffbayes  # noqa: F401  (float64)
 from stiffbayes.campaign import loop as C
 from stiffbayes.campaign.export import export_table
+from stiffbayes.campaign.results import relative_halfwidths, target_reached
 from stiffbayes.campaign.rig import rig_from_dict
 from stiffbayes.campaign.store import CampaignStore, integrity_check
 from stiffbayes.campaign.store_schema import StoreError
@@ -80,7 +81,7 @@ def test_result_and_store(done):
         w = np.asarray(wrench_base(cfg.rig.robot, load_from_dict(r.load), r.q))
         np.testing.assert_allclose(r.wrench, w, rtol=0, atol=1e-12)
     # the stopping quantity equals Posterior.summary's on the same draws
-    h, *_ = C.relative_halfwidths(res.posterior.log_k_draws(), 0.95)
+    h, *_ = relative_halfwidths(res.posterior.log_k_draws(), 0.95)
     np.testing.assert_allclose(h, res.summary()["rel_halfwidth"].to_numpy(), rtol=1e-12)
     np.testing.assert_allclose(res.history[-1], h, rtol=1e-12)  # the last update is the final Laplace fit
 
@@ -275,12 +276,12 @@ def test_relative_halfwidth_closed_form_and_rule():
     """For log k ~ N(mu, s^2): h = (e^{z s} - e^{-z s}) / 2 with z = 1.95996."""
     s = 0.05
     draws = np.random.default_rng(1).normal(np.log([1e4, 1e5]), s, (200_000, 2))
-    h, med, lo, hi = C.relative_halfwidths(draws, 0.95)
+    h, med, lo, hi = relative_halfwidths(draws, 0.95)
     z = 1.959963984540054
     np.testing.assert_allclose(h, math.sinh(z * s), rtol=5e-3)
     np.testing.assert_allclose(med, [1e4, 1e5], rtol=1e-3)
-    assert C.target_reached([0.05, 0.5], (0,), 0.1) and not C.target_reached([0.05, 0.5], (0, 1), 0.1)
-    assert C.target_reached([0.5, 0.5], (), 0.1)
+    assert target_reached([0.05, 0.5], (0,), 0.1) and not target_reached([0.05, 0.5], (0, 1), 0.1)
+    assert target_reached([0.5, 0.5], (), 0.1)
 
 
 class _Prompt:

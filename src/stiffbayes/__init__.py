@@ -111,7 +111,7 @@ _LAZY = {
     # campaigns, report, real rigs
     "run_campaign": "campaign.loop",
     "resume_campaign": "campaign.loop",
-    "CampaignResult": "campaign.loop",
+    "CampaignResult": "campaign.results",
     "write_report": "campaign.report",
     "URRobot": "hardware.ur",
     "SerialSensor": "hardware.serial_sensor",

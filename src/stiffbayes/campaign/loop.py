@@ -12,16 +12,9 @@ and, when the stopping rule holds (or the budget is spent), a final NUTS fit.
 
 Stopping rule
 -------------
-With the equal-tailed credible interval [k_lo, k_hi] at probability p (0.95) and the
-median k_med of each joint's stiffness, the relative half-width is
-
-.. math:: h_j = \frac{k_{hi,j} - k_{lo,j}}{2\,k_{med,j}}
-
-(:meth:`stiffbayes.inference.posterior.Posterior.summary`); the campaign stops when
-h_j ≤ ``target`` (default 0.10, i.e. "within ±10 % of its median") for every joint the
-rig can excite (:func:`stiffbayes.design.proposals.unexcitable_joints` names the others: they
-keep their prior, are reported, and never block the rule), or after
-``max_experiments`` measured experiments. The rule is checked on the Laplace
+Each joint the rig can excite must reach a relative credible half-width h_j <= ``target``
+(:mod:`stiffbayes.campaign.results`: the quantity, the rule and :class:`CampaignResult`),
+or the budget ``max_experiments`` is spent. The rule is checked on the Laplace
 approximation after every experiment and confirmed on the final fit; if the final
 fit misses it and the budget allows, the loop goes on.
 
@@ -86,6 +79,7 @@ from stiffbayes.campaign.config import (
     load_campaign_config,
     simulation_from_dict,
 )
+from stiffbayes.campaign.results import CampaignResult, relative_halfwidths, target_reached
 from stiffbayes.campaign.routes import (
     _FATAL_CHECKS,
     candidate_pool,
@@ -101,7 +95,6 @@ __all__ = [
     "STRATEGIES",
     "CampaignSettings",
     "CampaignConfig",
-    "CampaignResult",
     "PlannedExperiment",
     "AutomaticLoadHandler",
     "OperatorLoadHandler",
@@ -116,8 +109,6 @@ __all__ = [
     "candidate_pool",
     "plan_route",
     "nearest_equivalent",
-    "relative_halfwidths",
-    "target_reached",
     "run_campaign",
     "resume_campaign",
     "config_from_store",
@@ -129,80 +120,6 @@ __all__ = [
 
 #: consecutive refused experiments after which the campaign stops
 _MAX_REFUSALS_IN_A_ROW = 20
-
-
-# ============================================================ stopping quantity
-def relative_halfwidths(log_k_draws, prob: float = 0.95) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    r"""(h, median, lo, hi) per joint from log-k draws: h = (k_hi − k_lo) / (2 k_med).
-
-    The equal-tailed interval at ``prob`` of k = exp(θ), as
-    :meth:`stiffbayes.inference.posterior.Posterior.summary` computes it.
-    """
-    k = np.exp(np.asarray(log_k_draws, dtype=np.float64))
-    lo, med, hi = np.quantile(k, [(1 - prob) / 2, 0.5, (1 + prob) / 2], axis=0)
-    return (hi - lo) / (2 * med), med, lo, hi
-
-
-def target_reached(halfwidths, identifiable, target: float) -> bool:
-    """Every identifiable joint's relative half-width ≤ target."""
-    h = np.asarray(halfwidths)
-    idx = np.asarray(identifiable, dtype=int)
-    return bool(idx.size == 0 or np.all(h[idx] <= target))
-
-
-# ==================================================================== results
-@dataclasses.dataclass(frozen=True, eq=False)
-class CampaignResult:
-    """What a campaign returns (immutable).
-
-    Attributes
-    ----------
-    posterior : stiffbayes.inference.posterior.Posterior, the final fit
-    n_experiments : number of measured experiments
-    history_n : (T,) measured experiments at each update
-    history : (T, n) relative half-widths of every joint at each update
-    stopped_reason : "target" (rule met), "max_experiments" (budget spent)
-    reached_target : whether the final posterior meets the rule
-    identifiable : joints (0-based) the rule applies to
-    unexcitable : joints the rig cannot excite (reported, prior only)
-    store_path : the campaign store
-    strategy, criterion, target : as run
-    n_refused : experiments the safety layer refused
-    wall_s : wall time of this call [s]
-    """
-
-    posterior: object
-    n_experiments: int
-    history_n: np.ndarray
-    history: np.ndarray
-    stopped_reason: str
-    reached_target: bool
-    identifiable: tuple
-    unexcitable: tuple
-    store_path: Path
-    strategy: str
-    criterion: str
-    target: float
-    n_refused: int = 0
-    wall_s: float = 0.0
-
-    def __post_init__(self):
-        for name in ("history_n", "history"):
-            a = np.array(getattr(self, name))
-            a.setflags(write=False)
-            object.__setattr__(self, name, a)
-
-    def summary(self, prob: float = 0.95):
-        """The final posterior's per-joint summary (a DataFrame)."""
-        return self.posterior.summary(prob, warn=False)
-
-    def experiments_to_target(self) -> int | None:
-        """The first experiment count at which the rule held (None if never)."""
-        idx = np.asarray(self.identifiable, dtype=int)
-        for n_e, h in zip(self.history_n, self.history):
-            if idx.size == 0 or np.all(h[idx] <= self.target):
-                return int(n_e)
-        return None
 
 
 @dataclasses.dataclass(frozen=True)
