@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import stiffbayes as sb
-from stiffbayes.kinematics.chain import ik
+from stiffbayes.kinematics.inverse import ik
 from stiffbayes.kinematics.transforms import log_so3
 
 N_REACH = 12

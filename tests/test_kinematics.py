@@ -12,6 +12,7 @@ from pin_oracle import pin_fk, pin_jacobian_base, pin_joint_frames, pinocchio_mo
 
 import stiffbayes as sb
 from stiffbayes.kinematics import chain as kin
+from stiffbayes.kinematics import inverse as inv
 from stiffbayes.kinematics.transforms import log_so3, rot_axis, skew
 
 N_PIN = 1000
@@ -121,49 +122,49 @@ def test_dls_equals_pinv_away_from_singularities_and_is_bounded_at_them():
     rng = np.random.default_rng(11)
     q = rng.uniform(-3, 3, (64, 6))
     j = np.asarray(sb.jacobian_base(robot, q))
-    s = np.asarray(kin.singular_values(j))
+    s = np.asarray(inv.singular_values(j))
     keep = s[:, -1] > 1e-2
     assert keep.sum() > 30
     pinv = np.linalg.pinv(j[keep])
-    np.testing.assert_allclose(np.asarray(kin.dls_inverse(j[keep], 0.0)), pinv, atol=1e-10)
+    np.testing.assert_allclose(np.asarray(inv.dls_inverse(j[keep], 0.0)), pinv, atol=1e-10)
     # the closed form J^T (J J^T + ξ² I)^-1 of eq. 2.76 for ξ > 0
     xi = 0.05
     closed = np.swapaxes(j, 1, 2) @ np.linalg.inv(j @ np.swapaxes(j, 1, 2) + xi**2 * np.eye(6))
-    np.testing.assert_allclose(np.asarray(kin.dls_inverse(j, xi)), closed, atol=1e-10)
+    np.testing.assert_allclose(np.asarray(inv.dls_inverse(j, xi)), closed, atol=1e-10)
     # at a singularity (UR5 q5 = 0: wrist) and next to it the pseudo-inverse explodes, DLS stays bounded
     q_sing = np.array([[0.3, -1.0, 0.5, -0.5, 0.0, 0.2], [0.3, -1.0, 0.5, -0.5, 1e-6, 0.2]])
     js = np.asarray(sb.jacobian_base(robot, q_sing))
-    assert np.asarray(kin.singular_values(js))[0, -1] < 1e-12
-    d = np.asarray(kin.dls_inverse(js, xi))
+    assert np.asarray(inv.singular_values(js))[0, -1] < 1e-12
+    d = np.asarray(inv.dls_inverse(js, xi))
     assert np.all(np.isfinite(d))
     assert np.linalg.norm(d, ord=2, axis=(1, 2)).max() <= 1.0 / (2 * xi) + 1e-12
     assert np.linalg.norm(np.linalg.pinv(js[1]), 2) > 1e6
     # batched damping
-    assert kin.dls_inverse(j[:4], np.array([0.0, 0.1, 0.2, 0.3])).shape == (4, 6, 6)
+    assert inv.dls_inverse(j[:4], np.array([0.0, 0.1, 0.2, 0.3])).shape == (4, 6, 6)
 
 
 def test_variable_damping_law_2_83():
     eps, xmax = 0.1, 0.2
     sig = np.array([0.0, 0.05, 0.1, 0.5])
-    xi = np.asarray(kin.variable_damping(sig, epsilon=eps, damping_max=xmax, eta=1.0))
+    xi = np.asarray(inv.variable_damping(sig, epsilon=eps, damping_max=xmax, eta=1.0))
     np.testing.assert_allclose(xi**2, [xmax**2, (1 - 0.25) * xmax**2, 0.0, 0.0], atol=1e-15)
-    xi2 = np.asarray(kin.variable_damping(0.05, epsilon=eps, damping_max=xmax, eta=2.0)) ** 2
+    xi2 = np.asarray(inv.variable_damping(0.05, epsilon=eps, damping_max=xmax, eta=2.0)) ** 2
     np.testing.assert_allclose(xi2, (1 - 0.5**4) * xmax**2, rtol=1e-14)
     robot = sb.load_robot("ur5")
     j = np.asarray(sb.jacobian_base(robot, np.array([0.3, -1.0, 1.0, -0.5, 1.0, 0.2])))
-    assert np.asarray(kin.singular_values(j))[-1] > eps
-    np.testing.assert_allclose(np.asarray(kin.dls_inverse_variable(j, epsilon=eps, damping_max=xmax)), np.linalg.inv(j), atol=1e-9)
+    assert np.asarray(inv.singular_values(j))[-1] > eps
+    np.testing.assert_allclose(np.asarray(inv.dls_inverse_variable(j, epsilon=eps, damping_max=xmax)), np.linalg.inv(j), atol=1e-9)
 
 
 def test_singular_values_and_manipulability():
     robot = sb.load_robot("panda")
     q = np.random.default_rng(5).uniform(robot.lower, robot.upper, (16, 7))
     j = np.asarray(sb.jacobian_base(robot, q))
-    np.testing.assert_allclose(np.asarray(kin.singular_values(j)), np.linalg.svd(j, compute_uv=False), atol=1e-12)
+    np.testing.assert_allclose(np.asarray(inv.singular_values(j)), np.linalg.svd(j, compute_uv=False), atol=1e-12)
     w = np.sqrt(np.linalg.det(j @ np.swapaxes(j, 1, 2)))
-    np.testing.assert_allclose(np.asarray(kin.manipulability(j)), w, rtol=1e-10)
+    np.testing.assert_allclose(np.asarray(inv.manipulability(j)), w, rtol=1e-10)
     # the Panda zero pose is singular (joints 1, 3, 5, 7 aligned)
-    assert float(kin.manipulability(sb.jacobian_base(robot, np.zeros(7)))) < 1e-12
+    assert float(inv.manipulability(sb.jacobian_base(robot, np.zeros(7)))) < 1e-12
 
 
 def test_log_so3_accurate_and_differentiable_everywhere():

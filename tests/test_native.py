@@ -127,7 +127,7 @@ def test_disabled_by_environment_gives_the_same_numbers(tmp_path):
     np.save(tmp_path / "q.npy", q)
     script = (
         "import json, sys, numpy as np, stiffbayes as sb\n"
-        "from stiffbayes import _native\n"
+        "from stiffbayes.kinematics import _native\n"
         f"q = np.load({str(tmp_path / 'q.npy')!r})\n"
         f"np.save({str(tmp_path / 'j.npy')!r}, np.asarray(sb.jacobian_base(sb.load_robot('ur10'), q)))\n"
         "print(json.dumps({'available': _native.available()}))\n"

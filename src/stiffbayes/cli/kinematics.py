@@ -81,7 +81,8 @@ def jacobian_cmd(
     tool_length: float = typer.Option(0.0, "--tool-length", help="extra tool length along TCP z [m]"),
 ) -> None:
     """Geometric Jacobian of the TCP (6 x n): linear rows v (m/rad) over angular rows w."""
-    from stiffbayes.kinematics.chain import jacobian_base, jacobian_tool, manipulability, singular_values
+    from stiffbayes.kinematics.chain import jacobian_base, jacobian_tool
+    from stiffbayes.kinematics.inverse import manipulability, singular_values
 
     if frame not in ("base", "tool"):
         raise ConfigurationError(f"option --frame: must be 'base' or 'tool', got {frame!r}")
