@@ -29,7 +29,7 @@ import numpy as np
 import stiffbayes as sb
 from stiffbayes.data import table as data
 from stiffbayes.design import protocols
-from stiffbayes.hardware import safety
+from stiffbayes.hardware.envelope import default_envelope
 from stiffbayes.hardware.sim import SimulatedRobot
 from stiffbayes.mechanics import loads, sensors
 
@@ -46,7 +46,7 @@ def build():
     wire = sensors.WirePotentiometer(np.asarray(thesis.sensor.anchor_base), TIP, SIGMA)
     mass = loads.THESIS_LOAD
     pull = loads.ForcePull(40.0, (1.0, 0.0, 0.0), TIP, label="40 N horizontal pull at the cantilever tip")
-    q_rand = protocols.random_design(robot, 16, seed=SEED + 1, envelope=safety.default_envelope(robot))
+    q_rand = protocols.random_design(robot, 16, seed=SEED + 1, envelope=default_envelope(robot))
     plan = [(q, mass) for q in thesis.q] + [(q, ld) for q in q_rand for ld in (mass, pull)]
     sim = SimulatedRobot(robot, np.asarray(K_TRUE), seed=SEED)
     backend = sim.sensor(wire)

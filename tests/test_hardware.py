@@ -27,7 +27,7 @@ from stiffbayes.campaign.rig import load_rig, rig_from_dict
 from stiffbayes.errors import ConfigurationError, HardwareError, SafetyError
 from stiffbayes.hardware.guard import GuardedRobot
 from stiffbayes.hardware.prompts import PromptLoadHandler
-from stiffbayes.hardware.safety import SafeRobot
+from stiffbayes.hardware.safe_robot import SafeRobot
 from stiffbayes.hardware.sim import SimulatedRobot
 from stiffbayes.hardware.ur import movej_duration
 from stiffbayes.mechanics.loads import ForcePull, HangingMass

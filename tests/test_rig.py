@@ -10,7 +10,8 @@ import pytest
 
 from stiffbayes.campaign.rig import Rig, load_rig, rig_from_dict
 from stiffbayes.errors import ConfigurationError
-from stiffbayes.hardware.safety import Envelope, pose_ok
+from stiffbayes.hardware.envelope import Envelope
+from stiffbayes.hardware.safety import pose_ok
 from stiffbayes.mechanics.loads import ForcePull, HangingMass, load_to_dict, wrench_base
 from stiffbayes.mechanics.sensors import PointTracker, sensor_to_dict
 

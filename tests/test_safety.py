@@ -16,6 +16,8 @@ import pytest
 import stiffbayes as sb
 from stiffbayes.errors import ConfigurationError, SafetyError
 from stiffbayes.hardware import safety
+from stiffbayes.hardware.envelope import Envelope, default_envelope
+from stiffbayes.hardware.safe_robot import SafeRobot
 
 TOOL = 0.1  # m, a short cantilever on the flange
 
@@ -28,7 +30,7 @@ def robot():
 @pytest.fixture(scope="module")
 def env():
     # a tighter box than the default so that the box check is exercised
-    return safety.Envelope(box_lo=(-0.75, -0.7, 0.0), box_hi=(0.7, 0.75, 0.9))
+    return Envelope(box_lo=(-0.75, -0.7, 0.0), box_hi=(0.7, 0.75, 0.9))
 
 
 HOME = np.array([0.0, -1.9, 1.6, -1.3, -1.57, 0.3])  # above the table, far from singularities
@@ -94,26 +96,26 @@ def ind_path_clearance(robot, env, q_from, q_to, s):
 
 # ----------------------------------------------------------------- envelope and pose_ok
 def test_envelope_defaults_and_config(robot):
-    e = safety.Envelope()
+    e = Envelope()
     assert (e.table_z, e.clearance, e.sigma_min, e.L, e.path_step) == (0.0, 0.05, 0.02, 0.8488, 0.005)
     assert e.z_min == pytest.approx(0.05)
-    e2 = safety.Envelope.from_config({"clearance": 0.08, "box_lo": [-0.5, -0.5, 0], "speed_cap": 0.3})
+    e2 = Envelope.from_config({"clearance": 0.08, "box_lo": [-0.5, -0.5, 0], "speed_cap": 0.3})
     assert e2.clearance == 0.08 and e2.box_lo == (-0.5, -0.5, 0.0) and e2.speed_cap == 0.3
     assert e2.box_hi == e.box_hi
     with pytest.raises(ConfigurationError, match="unknown key 'sigma'"):
-        safety.Envelope.from_config({"sigma": 0.1})
+        Envelope.from_config({"sigma": 0.1})
     with pytest.raises(ConfigurationError, match="'box_hi'"):
-        safety.Envelope.from_config({"box_hi": [1.0, 1.0]})
+        Envelope.from_config({"box_hi": [1.0, 1.0]})
     with pytest.raises(ConfigurationError, match="'speed_cap'"):
-        safety.Envelope.from_config({"speed_cap": -1.0})
+        Envelope.from_config({"speed_cap": -1.0})
     with pytest.raises(ConfigurationError, match="'path_step'"):
-        safety.Envelope.from_config({"path_step": "fine"})
+        Envelope.from_config({"path_step": "fine"})
     with pytest.raises(ConfigurationError, match="box_lo"):
-        safety.Envelope.from_config({"box_lo": [2.0, 0, 0]})
-    d = safety.default_envelope(robot)
+        Envelope.from_config({"box_lo": [2.0, 0, 0]})
+    d = default_envelope(robot)
     # the sampled reach of a UR5 with a 0.1 m tool: more than the bare arm's 0.85 m
     assert 0.9 < d.L < 1.15 and d.box_hi[0] > d.L
-    assert safety.Envelope.from_config({}, robot=robot) == d
+    assert Envelope.from_config({}, robot=robot) == d
 
 
 def test_pose_ok_matches_independent_check(robot, env):
@@ -288,13 +290,13 @@ class Mass:
 def test_safe_robot_arming_payload_and_logging(robot, env):
     log = []
     real = RecordingBackend(HOME)
-    sr = safety.SafeRobot(real, robot, env, armed=False, is_real=True, on_refusal=log.append)
+    sr = SafeRobot(real, robot, env, armed=False, is_real=True, on_refusal=log.append)
     with pytest.raises(SafetyError, match=r"robot not armed: pass --armed") as info:
         sr.move_joints(HOME + 0.01)
     assert info.value.check == "not_armed" and real.moves == [] and len(log) == 1
     sr.stop()
     assert real.stopped == 1  # stopping is never refused
-    armed = safety.SafeRobot(real, robot, env, armed=True, is_real=True, on_refusal=log.append, tool_payload_kg=0.4)
+    armed = SafeRobot(real, robot, env, armed=True, is_real=True, on_refusal=log.append, tool_payload_kg=0.4)
     armed.move_joints(HOME + 0.01)
     assert len(real.moves) == 1 and real.moves[0][2] == env.speed_cap and real.moves[0][3] == env.acc_cap
     armed.apply_load(Mass(1.904))
@@ -308,7 +310,7 @@ def test_safe_robot_arming_payload_and_logging(robot, env):
     assert armed.payload_kg == pytest.approx(0.4)
     # a simulated backend needs no arming; a backend without speed keywords still works
     plain = PlainBackend(HOME)
-    sim = safety.SafeRobot(plain, robot, env, armed=False, is_real=False)
+    sim = SafeRobot(plain, robot, env, armed=False, is_real=False)
     sim.move_joints(HOME - 0.02)
     np.testing.assert_allclose(plain.moves[0], HOME - 0.02)
     with pytest.raises(SafetyError, match="joint 1"):
@@ -320,7 +322,7 @@ def test_fuzz_10k_targets_never_reach_the_backend_unsafe(robot, env):
     rng = np.random.default_rng(2024)
     backend = RecordingBackend(HOME)
     log = []
-    sr = safety.SafeRobot(backend, robot, env, armed=True, is_real=True, on_refusal=log.append)
+    sr = SafeRobot(backend, robot, env, armed=True, is_real=True, on_refusal=log.append)
     n = 10_000
     kind = rng.choice(4, size=n, p=[0.55, 0.27, 0.15, 0.03])
     attempts = []  # (q_to, speed, acc, payload, accepted, message)

@@ -31,7 +31,8 @@ import pytest
 
 import stiffbayes
 from stiffbayes.errors import SafetyError
-from stiffbayes.hardware.safety import SafeRobot, default_envelope
+from stiffbayes.hardware.envelope import default_envelope
+from stiffbayes.hardware.safe_robot import SafeRobot
 from stiffbayes.hardware.ur import URRobot
 from stiffbayes.testing.fake_ur import FakeURController
 

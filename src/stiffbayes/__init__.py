@@ -85,11 +85,11 @@ _LAZY = {
     # simulated rig and safety
     "SimulatedRobot": "hardware.sim",
     "SimulatedSensor": "hardware.sim",
-    "Envelope": "hardware.safety",
-    "default_envelope": "hardware.safety",
+    "Envelope": "hardware.envelope",
+    "default_envelope": "hardware.envelope",
     "pose_ok": "hardware.safety",
     "check_motion": "hardware.safety",
-    "SafeRobot": "hardware.safety",
+    "SafeRobot": "hardware.safe_robot",
     # design, rig, store
     "Rig": "campaign.rig",
     "load_rig": "campaign.rig",

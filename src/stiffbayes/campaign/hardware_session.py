@@ -40,7 +40,7 @@ and load handlers are in :mod:`stiffbayes.hardware.prompts`)::
 Arming
 ------
 A real robot moves only when the campaign is armed (``armed=True`` / ``--armed``,
-enforced by :class:`stiffbayes.hardware.safety.SafeRobot`) *and* the operator has confirmed
+enforced by :class:`stiffbayes.hardware.safe_robot.SafeRobot`) *and* the operator has confirmed
 it: :func:`run_campaign` asks before it connects (``confirm`` callable for tests,
 else a typed "yes" on a terminal), and the :class:`GuardedRobot` under the safety
 layer refuses every motion until that confirmation was given.

@@ -40,7 +40,7 @@ pose stays above the table and inside the workspace box (:func:`reachable_from`)
 so that every candidate can be reached directly or through home. Each motion is
 planned by :func:`plan_route` (direct, else via home, with
 :func:`stiffbayes.hardware.safety.check_motion`) and then commanded through
-:class:`stiffbayes.hardware.safety.SafeRobot`; a route the safety layer refuses is logged in
+:class:`stiffbayes.hardware.safe_robot.SafeRobot`; a route the safety layer refuses is logged in
 the store and the experiment is marked ``refused``.
 
 Resume
@@ -313,7 +313,7 @@ class _Session:
 
     def __init__(self, config: CampaignConfig, store, *, backends=None, armed=False, progress=True, out=None):
         from stiffbayes.design.proposals import unexcitable_joints
-        from stiffbayes.hardware.safety import SafeRobot
+        from stiffbayes.hardware.safe_robot import SafeRobot
         from stiffbayes.inference.priors import default_prior
 
         self.config, self.store = config, store

@@ -13,7 +13,7 @@ A :class:`Rig` is an immutable description, read from a TOML file by
     offset = [0.10, 0.0, 0.05]             # m, tool frame
     sigma = 2e-5                           # SI; the design needs a number here
     # a wire_potentiometer may declare range = [lo, hi] (m, anchor-to-hook distance):
-    # the envelope then keeps every pose and moveJ path inside it (safety.Envelope.wires)
+    # the envelope then keeps every pose and moveJ path inside it (envelope.Envelope.wires)
 
     [loads.mass_x30]                       # the load cases the rig can apply, in this order
     type = "hanging_mass"                  # (stiffbayes.mechanics.loads.load_from_dict)
@@ -26,7 +26,7 @@ A :class:`Rig` is an immutable description, read from a TOML file by
     offset = [0.0, 0.0, 0.05]              # m, tool frame
     payload = 0.3                          # kg the rig hangs on the flange
 
-    [safety]                               # stiffbayes.hardware.safety.Envelope.from_config keys;
+    [safety]                               # stiffbayes.hardware.envelope.Envelope.from_config keys;
     table_z = 0.0                          # missing ones: default_envelope(robot)
 
     [task]                                 # optional: the user's task, for the "task" criterion
@@ -50,7 +50,7 @@ import numpy as np
 
 from stiffbayes._io import read_toml
 from stiffbayes.errors import ConfigurationError, StiffbayesError
-from stiffbayes.hardware.safety import Envelope, default_envelope
+from stiffbayes.hardware.envelope import Envelope, default_envelope
 from stiffbayes.kinematics.robot import Robot
 from stiffbayes.kinematics.robots import list_robots, load_robot
 from stiffbayes.mechanics.loads import load_from_dict, load_to_dict
@@ -94,7 +94,7 @@ class Rig:
     sensors : dict name -> sensor model (``stiffbayes.mechanics.sensors``), file order
     loads : tuple of load cases (``stiffbayes.mechanics.loads``) the rig can apply
     load_names : tuple of str, the names of ``loads`` (same order)
-    envelope : the safety envelope (``stiffbayes.hardware.safety.Envelope``)
+    envelope : the safety envelope (``stiffbayes.hardware.envelope.Envelope``)
     task : Task or None
     hardware : dict, the ``[hardware]`` table as written (default ``{"robot": "sim"}``)
     name, description, source : descriptive strings (source: the file)

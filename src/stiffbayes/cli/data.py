@@ -123,7 +123,7 @@ def simulate(
     """Simulate a stiffness campaign and write data.csv + data.toml (atomically)."""
     from stiffbayes.data.table import make_dataset, write_table
     from stiffbayes.design.protocols import random_design, thesis_design
-    from stiffbayes.hardware.safety import default_envelope
+    from stiffbayes.hardware.envelope import default_envelope
     from stiffbayes.hardware.sim import SimulatedRobot
     from stiffbayes.kinematics.robots import load_robot
     from stiffbayes.mechanics.loads import wrench_base

@@ -95,7 +95,7 @@ def candidate_poses(robot, envelope, n: int, *, seed: int = 0, max_tries: int | 
     Parameters
     ----------
     robot : Robot
-    envelope : stiffbayes.hardware.safety.Envelope
+    envelope : stiffbayes.hardware.envelope.Envelope
     n : number of candidates wanted (>= 1)
     seed : seed of the NumPy generator
     max_tries : give up after this many drawn poses (default max(100 n, 10^5))

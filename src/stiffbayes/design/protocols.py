@@ -1,7 +1,7 @@
 r"""Experiment protocols: which poses and loads a classical (non-adaptive) campaign uses.
 
 - :func:`random_design` — uniform random configurations inside the joint limits,
-  optionally filtered by a pose mask (a :class:`stiffbayes.hardware.safety.Envelope` or any
+  optionally filtered by a pose mask (a :class:`stiffbayes.hardware.envelope.Envelope` or any
   ``mask(q) -> bool`` function), the baseline of DESIGN §9.
 - :func:`thesis_design` — the thesis's protocol (seed 000 §5.2-5.3): θ1 = 0, the
   wrist at θ4 = θ5 = 45°, (θ2, θ3) inside the dexterity zones of §5.2.1 (or outside
@@ -78,7 +78,7 @@ def random_design(robot: Robot, n: int, *, seed: int, envelope=None, batch: int 
     robot : Robot
     n : number of poses (>= 1)
     seed : int, NumPy ``default_rng`` seed (the same seed gives the same poses)
-    envelope : optional pose filter: a :class:`stiffbayes.hardware.safety.Envelope` (poses that
+    envelope : optional pose filter: a :class:`stiffbayes.hardware.envelope.Envelope` (poses that
         pass :func:`stiffbayes.hardware.safety.pose_ok`), or a function ``mask(q (N, dof)) ->
         (N,) bool``. Candidates are drawn in batches of ``batch`` and rejected until
         n pass.

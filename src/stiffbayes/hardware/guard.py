@@ -28,7 +28,7 @@ _SAFETY_WORDS = ("protective stop", "emergency stop", "safety stop", "robot mode
 class GuardedRobot:
     """The UR backend seen by the campaign: arming gate, fault classification, fault epoch.
 
-    Sits *under* :class:`stiffbayes.hardware.safety.SafeRobot` (which checks every motion).
+    Sits *under* :class:`stiffbayes.hardware.safe_robot.SafeRobot` (which checks every motion).
 
     Parameters
     ----------

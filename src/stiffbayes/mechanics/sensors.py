@@ -152,7 +152,7 @@ class WirePotentiometer(Sensor):
     ``range_m`` = (lo, hi) [m], optional: the anchor–attachment distances |s − a| over
     which the wire measures (its stroke, from the datasheet, less a margin). A rig with
     it refuses every pose and every motion that would take the wire outside
-    (:class:`stiffbayes.hardware.safety.Envelope` ``wires``): pulling a wire past its stroke
+    (:class:`stiffbayes.hardware.envelope.Envelope` ``wires``): pulling a wire past its stroke
     breaks the sensor.
     """
 
