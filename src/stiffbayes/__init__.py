@@ -1,18 +1,15 @@
 """stiffbayes: Bayesian joint-stiffness identification for serial robots.
 
-Importing the package enables float64 in JAX (deflections of 1e-5 m on 1 m poses).
-The public API is listed explicitly in ``__all__``; the robot and kinematics names
-are imported eagerly, the rest on first use (so that ``import stiffbayes`` and the
-CLI start fast without importing numpyro, arviz or SQLite machinery they may not need).
+The public API is listed explicitly in ``__all__``. Every name but the errors is
+imported on first use, so ``import stiffbayes`` and ``stiffbayes --help`` load neither
+JAX nor numpyro; the first computing name you touch enables float64 in JAX
+(deflections of 1e-5 m on 1 m poses) and the persistent compilation cache
+(:mod:`stiffbayes._cache`).
 """
 
 import importlib as _importlib
 
-import jax as _jax
-
-_jax.config.update("jax_enable_x64", True)
-
-from stiffbayes.errors import (  # noqa: E402
+from stiffbayes.errors import (
     ConfigurationError,
     DataError,
     HardwareError,
@@ -21,26 +18,26 @@ from stiffbayes.errors import (  # noqa: E402
     StiffbayesError,
     UnreachableError,
 )
-from stiffbayes.kinematics.chain import (  # noqa: E402
-    IKResult,
-    dls_inverse,
-    dls_inverse_variable,
-    fk,
-    ik,
-    jacobian_base,
-    jacobian_tool,
-    joint_frames,
-    manipulability,
-    singular_values,
-    variable_damping,
-)
-from stiffbayes.kinematics.robot import Robot  # noqa: E402
-from stiffbayes.kinematics.robots import list_robots, load_robot  # noqa: E402
 
 __version__ = "0.1.0"
 
 # public name -> module that defines it (imported on first access)
 _LAZY = {
+    # the robot and its kinematics
+    "Robot": "kinematics.robot",
+    "load_robot": "kinematics.robots",
+    "list_robots": "kinematics.robots",
+    "fk": "kinematics.chain",
+    "joint_frames": "kinematics.chain",
+    "jacobian_base": "kinematics.chain",
+    "jacobian_tool": "kinematics.chain",
+    "ik": "kinematics.inverse",
+    "IKResult": "kinematics.inverse",
+    "dls_inverse": "kinematics.inverse",
+    "dls_inverse_variable": "kinematics.inverse",
+    "variable_damping": "kinematics.inverse",
+    "singular_values": "kinematics.inverse",
+    "manipulability": "kinematics.inverse",
     "robot_from_urdf": "kinematics.urdf",
     # dexterity (seed 000 §3.2.1)
     "normalized_jacobian": "kinematics.dexterity",
@@ -118,20 +115,6 @@ _LAZY = {
 }
 
 __all__ = [
-    "Robot",
-    "load_robot",
-    "list_robots",
-    "fk",
-    "joint_frames",
-    "jacobian_base",
-    "jacobian_tool",
-    "ik",
-    "IKResult",
-    "dls_inverse",
-    "dls_inverse_variable",
-    "variable_damping",
-    "singular_values",
-    "manipulability",
     "StiffbayesError",
     "RobotDefinitionError",
     "ConfigurationError",

@@ -16,7 +16,6 @@ import typer
 
 from stiffbayes.cli._common import parse_vector, print_json, to_jsonable
 from stiffbayes.errors import ConfigurationError
-from stiffbayes.kinematics.robots import list_robots, load_robot
 
 __all__ = ["register", "resolve_robot"]
 
@@ -32,6 +31,8 @@ def resolve_robot(ref: str, *, tool_length: float = 0.0):
             extra[2, 3] = tool_length
             robot = robot.with_tool(extra)
         return robot
+    from stiffbayes.kinematics.robots import load_robot
+
     return load_robot(ref, tool_length=tool_length)
 
 
@@ -43,6 +44,8 @@ def _q(robot, q: Optional[str], deg: bool) -> np.ndarray:
 
 def robots() -> None:
     """List the built-in robots with their joint count and source."""
+    from stiffbayes.kinematics.robots import list_robots, load_robot
+
     for name in list_robots():
         r = load_robot(name)
         typer.echo(f"{name:10s} {r.n_joints} joints  payload {r.payload_max:g} kg  {r.source.split(';')[0][:70]}")
