@@ -29,7 +29,7 @@ from stiffbayes.hardware.guard import GuardedRobot
 from stiffbayes.hardware.prompts import PromptLoadHandler
 from stiffbayes.hardware.safe_robot import SafeRobot
 from stiffbayes.hardware.sim import SimulatedRobot
-from stiffbayes.hardware.ur import movej_duration
+from stiffbayes.hardware.ur_pose import movej_duration
 from stiffbayes.mechanics.loads import ForcePull, HangingMass
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "rig.toml"
@@ -83,7 +83,8 @@ def test_the_shipped_rig_is_the_thesis_setup(example):
         ({"load_handler": "robotic"}, "'load_handler' must be one of operator, automatic"),
         ({"load_handler": "automatic"}, "needs a declared force rig"),
         ({"force_rig": {"driver": "x.y:Z"}}, "load_handler = 'operator'"),
-        ({"force_rig": {"driver": "nocolon"}, "load_handler": "automatic"}, "'driver' must be 'module:callable'"),
+        ({"force_rig": {"driver": "no such/driver"}, "load_handler": "automatic"}, "'driver' must be the name of an installed driver"),
+        ({"force_rig": {"host": "x"}, "load_handler": "automatic"}, "missing key 'driver'"),
         ({"tool_mass": 7.0}, "over the robot's rating"),
         ({"tool_cog": [0, 0]}, "'tool_cog' must be a list of 3 numbers"),
         ({"sensor": {"port": "/dev/ttyUSB0"}}, "missing key 'length_m'"),

@@ -415,7 +415,7 @@ def test_automatic_force_rig_applies_the_load(rigdir, fake, ur5):
     with device(fake) as dev:
         cfg, _ = make_config(rigdir, fake, dev.port)
         rig = (rigdir / "rig.toml").read_text().replace('load_handler = "operator"', 'load_handler = "automatic"')
-        rig += f'[hardware.force_rig]\ndriver = "stiffbayes.testing.fake_ur:PlantForceRig"\nhost = "{fake.host}"\n'
+        rig += f'[hardware.force_rig]\ndriver = "fake-ur-force-rig"\nhost = "{fake.host}"\n'
         (rigdir / "rig.toml").write_text(rig)
         backends = hardware.build_backends(cfg, armed=True, confirmed=True)
         try:

@@ -18,11 +18,11 @@ from stiffbayes.campaign.routes import home_pose
 from stiffbayes.errors import ConfigurationError
 from stiffbayes.hardware.bundle import AutomaticLoadHandler, Backends
 from stiffbayes.hardware.config import HardwareConfig
-from stiffbayes.hardware.drivers import _resolve
+from stiffbayes.hardware.drivers import check_driver, check_stored_drivers, resolve_driver
 from stiffbayes.hardware.guard import ExperimentSensor, GuardedRobot
 from stiffbayes.hardware.prompts import ForceRigLoadHandler, PromptLoadHandler
 
-__all__ = ["build_backends", "make_backends", "register_hardware"]
+__all__ = ["build_backends", "check_rig_drivers", "check_store_drivers", "make_backends", "register_hardware"]
 
 #: hardware kinds (``[hardware] robot = ...``) -> factory(config, home) -> Backends
 _HARDWARE: dict[str, Callable] = {}
@@ -71,6 +71,40 @@ def make_backends(config: CampaignConfig, home) -> Backends:
 
 
 
+def check_rig_drivers(config, hw: HardwareConfig | None = None) -> None:
+    """Refuse, before anything is imported or connected, a driver the rig may not name.
+
+    The force rig's ``driver`` must be an installed entry point, or a raw
+    ``module:callable`` in ``config.allowed_drivers`` (the command line's
+    ``--allow-driver``; never read from a store). Raises ConfigurationError (one line
+    naming the rig's source — the store on resume — and the driver).
+    """
+    cfg = as_campaign_config(config)
+    hw = hw or HardwareConfig.from_rig(cfg.rig)
+    if hw.force_rig is not None:
+        check_driver(hw.force_rig["driver"], f"{hw.where} [hardware.force_rig]", allow=cfg.allowed_drivers)
+
+
+def check_store_drivers(store_path) -> None:
+    """Refuse a store whose rig names a driver that is not installed, or a raw
+    ``module:callable`` its campaign was not run with (report, export: they resolve nothing).
+
+    Reads the store's campaign record only; imports nothing it names
+    (:func:`stiffbayes.hardware.drivers.check_stored_drivers`). A store without a
+    campaign passes (its readers say what is missing).
+    """
+    from stiffbayes.campaign.store import CampaignStore
+
+    with CampaignStore(store_path, create=False) as st:
+        if not st.has_campaign():
+            return
+        camp = st.campaign()
+    rig, cfg = camp.get("rig"), camp.get("config")
+    recorded = cfg.get("allowed_drivers") if isinstance(cfg, dict) else None
+    check_stored_drivers(rig.get("hardware") if isinstance(rig, dict) else None, f"{store_path}: campaign rig",
+                         recorded=tuple(r for r in recorded if isinstance(r, str)) if isinstance(recorded, list) else ())
+
+
 def build_backends(config, home=None, *, armed: bool = True, confirmed: bool = False, confirm=None, prompt=None, out=None):
     """The :class:`stiffbayes.campaign.loop.Backends` of a campaign config's rig.
 
@@ -81,8 +115,12 @@ def build_backends(config, home=None, *, armed: bool = True, confirmed: bool = F
     loads go through a :class:`PromptLoadHandler` (``prompt``) or the declared force
     rig. Every sensor read is checked against faults (:class:`MeasurementInterrupted`).
     Nothing is left open when building fails.
+
+    Drivers are looked up by name (:func:`stiffbayes.hardware.drivers.resolve_driver`):
+    the serial sensors through the ``serial`` entry point, the force rig through the
+    name its ``driver`` key gives (a raw ``module:callable`` only when in
+    ``config.allowed_drivers``, :func:`check_rig_drivers`).
     """
-    from stiffbayes.hardware.serial_sensor import SerialSensor
     from stiffbayes.hardware.ur import URRobot
 
     cfg = as_campaign_config(config)
@@ -91,17 +129,19 @@ def build_backends(config, home=None, *, armed: bool = True, confirmed: bool = F
     if not hw.is_real:  # needs the config's [simulation] (the hidden truth)
         h = home if home is not None else home_pose(rig.robot, rig.envelope, cfg.settings.home)
         return make_backends(cfg, h)
+    check_rig_drivers(cfg, hw)  # before anything opens
     say = out or (lambda s: print(s, file=sys.stderr))
     opened = []
     try:
         serials = {}
+        SerialSensor = resolve_driver("serial", f"{hw.where} [hardware.sensor]") if hw.sensors else None  # noqa: N806
         for name, table in hw.sensors.items():
             serials[name] = SerialSensor.from_config(table, where=f"{hw.where} sensor {name!r}", open=True)
             opened.append(serials[name])
         driver = None
         if hw.load_handler == "automatic":
             kw = {k: v for k, v in hw.force_rig.items() if k != "driver"}
-            factory = _resolve(hw.force_rig["driver"], f"{hw.where} [hardware.force_rig]")
+            factory = resolve_driver(hw.force_rig["driver"], f"{hw.where} [hardware.force_rig]", allow=cfg.allowed_drivers)
             try:
                 driver = factory(**kw)
             except TypeError as exc:

@@ -155,6 +155,8 @@ class CampaignConfig:
         estimator), ``seed`` (noise), ``gravity`` (bool), ``q_noise`` [rad]
     store : Path or None — the store named by the config file
     source : the config file (or "")
+    allowed_drivers : raw ``module:callable`` drivers the command line allowed for this
+        session (``--allow-driver``); recorded in a new store, never read back from one
     """
 
     rig: object
@@ -163,6 +165,7 @@ class CampaignConfig:
     simulation: dict = dataclasses.field(default_factory=dict)
     store: Path | None = None
     source: str = ""
+    allowed_drivers: tuple = ()
 
 
 _CONFIG_KEYS = {"rig", "store", "campaign", "prior", "simulation"}
@@ -358,6 +361,7 @@ def _store_config(config: CampaignConfig) -> dict:
         "prior": None if config.prior is None else prior_to_dict(config.prior),
         "simulation": dict(config.simulation),
         "source": str(config.source),
+        "allowed_drivers": list(config.allowed_drivers),  # a record only: config_from_store never allows from it
     }
 
 

@@ -34,8 +34,18 @@ and load handlers are in :mod:`stiffbayes.hardware.prompts`)::
     timeout_s = 1.0
 
     [hardware.force_rig]          # only with load_handler = "automatic" on a real robot
-    driver = "package.module:Factory"   # -> object with apply(load), remove(), optional close()
-    # other keys are passed to the factory
+    driver = "my-force-rig"       # an installed driver (entry point, group "stiffbayes.drivers")
+    # other keys are passed to it; it builds an object with apply(load), remove(), optional close()
+
+Drivers
+-------
+``driver`` names an installed entry point (:mod:`stiffbayes.hardware.drivers`). A raw
+``"package.module:Factory"`` (a driver under development) is imported only when the
+command line allows it: ``campaign run --allow-driver package.module:Factory`` (the
+store records that it was allowed) and, on resume, ``--allow-driver`` again or
+``--rig RIG.toml``, the rig file that declares the same force rig. A store never
+allows one itself; the driver is checked before the arming prompt, before anything
+connects.
 
 Arming
 ------
@@ -71,7 +81,7 @@ from typing import Callable
 import numpy as np
 
 from stiffbayes.campaign import loop as _campaign
-from stiffbayes.campaign.backends import build_backends
+from stiffbayes.campaign.backends import build_backends, check_rig_drivers
 from stiffbayes.errors import ConfigurationError, HardwareError, SafetyError
 from stiffbayes.hardware.config import HardwareConfig, SafetyStopped, _recoverable
 from stiffbayes.hardware.guard import _SAFETY_WORDS
@@ -126,7 +136,9 @@ def describe_hardware(rig, hw: HardwareConfig | None = None) -> list[str]:
     if hw.load_handler == "operator":
         lines.append(f"loads: hung by the operator at prompts (time-out {hw.prompt_timeout_s:g} s)")
     else:
-        lines.append(f"loads: automatic, force rig {hw.force_rig['driver']}")
+        drv = hw.force_rig["driver"]
+        how = "a raw module:callable, imported only with --allow-driver" if ":" in drv else "installed driver"
+        lines.append(f"loads: automatic, force rig {drv!r} ({how}; NOT started)")
     lines.append("the robot moves only with --armed and the operator's confirmation")
     return lines
 
@@ -141,7 +153,7 @@ def dry_run(config, *, n: int | None = None, strategy: str | None = None, q_now=
     :func:`stiffbayes.campaign.loop.plan_route` at the envelope's caps, with the UR moveJ
     duration of every leg. Returns the motions (refused ones with their reason).
     """
-    from stiffbayes.hardware.ur import movej_duration
+    from stiffbayes.hardware.ur_pose import movej_duration
 
     cfg = _campaign.as_campaign_config(config)
     rig, s = cfg.rig, cfg.settings
@@ -238,8 +250,24 @@ def _drive(first, path, cfg, hw, *, armed, prompt, out, progress, max_recoveries
             session = lambda b: _campaign.resume_campaign(path, backends=b, armed=armed, progress=progress, out=say)  # noqa: E731
 
 
+def _allowing(cfg, allow, where: str):
+    """``cfg`` with the raw drivers ``allow`` permits (each must be one the rig names)."""
+    allow = tuple(str(a) for a in allow)
+    if not allow:
+        return cfg
+    named = [t["driver"] for t in [cfg.rig.hardware.get("force_rig")] if isinstance(t, dict) and "driver" in t]
+    for a in allow:
+        if ":" not in a:
+            raise ConfigurationError(f"--allow-driver {a}: expected a raw 'module:callable' (installed drivers need no "
+                                     "permission)")
+        if a not in named:
+            raise ConfigurationError(f"--allow-driver {a}: {where} names no such driver "
+                                     f"(it names {', '.join(map(repr, named)) or 'none'})")
+    return dataclasses.replace(cfg, allowed_drivers=tuple(dict.fromkeys((*cfg.allowed_drivers, *allow))))
+
+
 def run_campaign(config, store_path=None, *, armed: bool = False, confirm=None, prompt=None, out=None, progress: bool = True,
-                 max_recoveries: int | None = None, **overrides):
+                 max_recoveries: int | None = None, allow_drivers=(), **overrides):
     """:func:`stiffbayes.campaign.loop.run_campaign` on the rig's hardware, with pause and resume on faults.
 
     Parameters
@@ -251,6 +279,8 @@ def run_campaign(config, store_path=None, *, armed: bool = False, confirm=None, 
     prompt : callable(message) -> str, the operator (load prompts, pauses); default stdin
     out : callable(str) for messages (default stderr)
     max_recoveries : pauses allowed (default ``[hardware] max_recoveries``)
+    allow_drivers : raw ``module:callable`` drivers the rig may name (``--allow-driver``);
+        each must be one the rig names; the new store records them
     **overrides : strategy, target, max_experiments, seed, ... (CampaignSettings)
 
     A simulated rig runs as :func:`stiffbayes.campaign.loop.run_campaign`. On a real rig,
@@ -261,9 +291,11 @@ def run_campaign(config, store_path=None, *, armed: bool = False, confirm=None, 
     from stiffbayes.campaign.store_lock import session_lock
 
     cfg = _campaign.as_campaign_config(config)
+    cfg = _allowing(cfg, allow_drivers, cfg.rig.source or cfg.rig.name)
     hw = HardwareConfig.from_rig(cfg.rig)
     if not hw.is_real:  # the simulator: the campaign module builds it (and its hidden truth)
-        return _campaign.run_campaign(config, store_path, armed=armed, progress=progress, out=out, **overrides)
+        return _campaign.run_campaign(cfg, store_path, armed=armed, progress=progress, out=out, **overrides)
+    check_rig_drivers(cfg, hw)  # before the arming prompt and before anything connects
     path = store_path if store_path is not None else cfg.store
     if path is None:
         raise ConfigurationError("run_campaign: no store path (argument 'store_path' or the config's 'store')")
@@ -277,10 +309,25 @@ def run_campaign(config, store_path=None, *, armed: bool = False, confirm=None, 
                       max_recoveries=max_recoveries, backends=backends)
 
 
+def _rig_allowance(rig_path, hw: HardwareConfig, store) -> tuple:
+    """The raw driver the rig file ``rig_path`` declares, if the store's force rig is the same table."""
+    theirs = HardwareConfig.from_rig(_campaign.as_campaign_config(rig_path).rig).force_rig
+    if theirs != hw.force_rig:
+        raise ConfigurationError(f"{store}: its [hardware.force_rig] {hw.force_rig!r} is not the one {rig_path} declares "
+                                 f"({theirs!r}); --rig allows nothing")
+    return (theirs["driver"],) if theirs is not None and ":" in theirs["driver"] else ()
+
+
 def resume_campaign(store_path, *, armed: bool = False, confirm=None, prompt=None, out=None, progress: bool = True,
-                    max_experiments: int | None = None, max_recoveries: int | None = None):
+                    max_experiments: int | None = None, max_recoveries: int | None = None, allow_drivers=(), rig=None):
     """:func:`stiffbayes.campaign.loop.resume_campaign` on the hardware the store's rig names,
-    with the same confirmation and fault recovery as :func:`run_campaign`."""
+    with the same confirmation and fault recovery as :func:`run_campaign`.
+
+    The store's drivers are resolved by name; a raw ``module:callable`` it names is
+    imported only when ``allow_drivers`` lists it or ``rig`` (a rig or campaign TOML,
+    the one the campaign was run with) declares the same ``[hardware.force_rig]`` —
+    what the store recorded at its run allows nothing.
+    """
     from stiffbayes.campaign.store import CampaignStore
     from stiffbayes.campaign.store_lock import session_lock
     from stiffbayes.campaign.store_schema import StoreError
@@ -291,8 +338,11 @@ def resume_campaign(store_path, *, armed: bool = False, confirm=None, prompt=Non
     with CampaignStore(p, create=False) as st:
         cfg = _campaign.config_from_store(st)
     hw = HardwareConfig.from_rig(cfg.rig)
+    allow = tuple(allow_drivers) + (_rig_allowance(rig, hw, p) if rig is not None else ())
+    cfg = _allowing(cfg, allow, str(p))
     if not hw.is_real:
         return _campaign.resume_campaign(p, armed=armed, progress=progress, out=out, max_experiments=max_experiments)
+    check_rig_drivers(cfg, hw)  # before the arming prompt and before anything connects
     with session_lock(p):  # before anything connects: one session per store
         if armed:
             confirm_armed(cfg.rig, hw, confirm)

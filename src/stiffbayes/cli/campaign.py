@@ -1,19 +1,22 @@
 """CLI commands of the campaign area: campaign run/resume/export, report, demo.
 
-- ``stiffbayes campaign run --config campaign.toml [--store S] [--dry-run] [--armed]``
-- ``stiffbayes campaign resume STORE [--armed]``
+- ``stiffbayes campaign run --config campaign.toml [--store S] [--dry-run] [--armed] [--allow-driver M:F]``
+- ``stiffbayes campaign resume STORE [--armed] [--allow-driver M:F | --rig RIG.toml]``
 - ``stiffbayes campaign export STORE --out data.csv``
 - ``stiffbayes report post.nc|store.db --out report.html``
 - ``stiffbayes demo [--seed S] [--out DIR]``
 
 Errors a user can cause end in one line on stderr with exit status 2 (``cli.main``).
+A store never names code to run: resume, report and export refuse a store whose rig
+names a driver that is not installed (or a raw ``module:callable`` not allowed on the
+command line, :mod:`stiffbayes.hardware.drivers`).
 """
 
 from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import Optional
+from typing import List, Optional
 
 import typer
 
@@ -43,6 +46,23 @@ def _echo_err(msg: str) -> None:
     typer.echo(msg, err=True)
 
 
+_ALLOW_HELP = ("a raw 'module:callable' force-rig driver the rig names, allowed to be imported (a driver under "
+               "development; installed drivers are named by their entry point); repeatable")
+
+
+def _check_store(path: Path) -> None:
+    """Refuse a campaign store naming a driver nobody installed or allowed (imports nothing)."""
+    from stiffbayes.campaign.backends import check_store_drivers
+
+    try:
+        with open(path, "rb") as f:
+            is_store = f.read(16) == b"SQLite format 3\x00"
+    except OSError:
+        return  # the command names the missing file itself
+    if is_store:
+        check_store_drivers(path)
+
+
 def _finish(result, prob: float) -> None:
     typer.echo(f"campaign {result.strategy}: {result.n_experiments} experiments, stopped: {result.stopped_reason}, "
                f"target ±{100 * result.target:g}% {'reached' if result.reached_target else 'NOT reached'} ({result.wall_s:.1f} s)")
@@ -65,6 +85,7 @@ def run_cmd(
     armed: bool = typer.Option(False, "--armed", help="allow a real robot to move (asks for confirmation)"),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="show the progress bar"),
     report: Optional[Path] = typer.Option(None, "--report", help="also write the HTML report here"),
+    allow_driver: Optional[List[str]] = typer.Option(None, "--allow-driver", help=_ALLOW_HELP),
 ) -> None:
     """Run a new campaign from a config file into its store."""
     from stiffbayes.campaign.hardware_session import dry_run as _dry_run
@@ -81,7 +102,7 @@ def run_cmd(
         _dry_run(cfg, out=typer.echo)
         return
     result = run_campaign(cfg, store, strategy=strategy, criterion=criterion, target=target, max_experiments=max_experiments, seed=seed,
-                          armed=armed, progress=progress, out=_echo_err)
+                          armed=armed, progress=progress, out=_echo_err, allow_drivers=tuple(allow_driver or ()))
     _finish(result, cfg.settings.prob)
     if report is not None:
         from stiffbayes.campaign.report import write_report
@@ -96,6 +117,9 @@ def resume_cmd(
     max_experiments: Optional[int] = typer.Option(None, "--max-experiments", help="raise the budget"),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="show the progress bar"),
     report: Optional[Path] = typer.Option(None, "--report", help="also write the HTML report here"),
+    allow_driver: Optional[List[str]] = typer.Option(None, "--allow-driver", help=_ALLOW_HELP),
+    rig: Optional[Path] = typer.Option(None, "--rig", help="the rig (or campaign) TOML the campaign was run with: allows "
+                                       "the raw 'module:callable' force rig it declares, if the store's is the same"),
 ) -> None:
     """Resume a killed or stopped campaign from its store (no completed reading is lost)."""
     from stiffbayes.campaign.hardware_session import resume_campaign
@@ -103,7 +127,8 @@ def resume_cmd(
 
     if not store.is_file():
         raise StoreError(f"{store}: store file not found")
-    result = resume_campaign(store, armed=armed, progress=progress, out=_echo_err, max_experiments=max_experiments)
+    result = resume_campaign(store, armed=armed, progress=progress, out=_echo_err, max_experiments=max_experiments,
+                             allow_drivers=tuple(allow_driver or ()), rig=rig)
     _finish(result, 0.95)
     if report is not None:
         from stiffbayes.campaign.report import write_report
@@ -117,6 +142,7 @@ def export_cmd(
     out: Path = typer.Option(..., "--out", help="table to write (.csv or .parquet); the sidecar .toml goes beside it"),
 ) -> None:
     """Export the measurement table (DESIGN §7) of a store, with its sidecar."""
+    _check_store(store)
     from stiffbayes.campaign.export import export_table
 
     table, side = export_table(store, out)
@@ -131,6 +157,9 @@ def report_cmd(
     title: Optional[str] = typer.Option(None, "--title", help="report title"),
 ) -> None:
     """Write the self-contained HTML report of a posterior or a campaign store."""
+    for p in (source, store):
+        if p is not None:
+            _check_store(p)
     from stiffbayes.campaign.report import write_report
 
     typer.echo(f"wrote {write_report(source, out, store=store, prob=prob, title=title)}")

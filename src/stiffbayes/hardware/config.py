@@ -12,6 +12,7 @@ import dataclasses
 import math
 
 from stiffbayes.errors import ConfigurationError, HardwareError
+from stiffbayes.hardware.drivers import check_driver_syntax
 
 __all__ = ["HardwareConfig", "LOAD_HANDLERS", "LinkLost", "SafetyStopped", "MeasurementInterrupted"]
 
@@ -87,7 +88,8 @@ class HardwareConfig:
     load_handler : "operator" | "automatic"
     prompt_timeout_s, recover_timeout_s, max_recoveries : operator and fault handling
     sensors : dict rig-sensor name -> serial table (``SerialSensor.from_config`` keys)
-    force_rig : the ``[hardware.force_rig]`` table, or None
+    force_rig : the ``[hardware.force_rig]`` table, or None; its ``driver`` is an entry-point name
+        (or a raw ``module:callable`` used only with ``--allow-driver``, :mod:`stiffbayes.hardware.drivers`)
     where : where the table came from (for messages)
     """
 
@@ -202,13 +204,13 @@ class HardwareConfig:
             wf = f"{where} [hardware.force_rig]"
             if not isinstance(force_rig, dict):
                 raise ConfigurationError(f"{wf}: expected a table")
-            drv = force_rig.get("driver")
-            if not isinstance(drv, str) or ":" not in drv:
-                raise ConfigurationError(f"{wf}: key 'driver' must be 'module:callable', got {drv!r}")
+            if "driver" not in force_rig:
+                raise ConfigurationError(f"{wf}: missing key 'driver' (the name of an installed force-rig driver)")
+            check_driver_syntax(force_rig["driver"], wf)  # imports nothing: resolve_driver does, when the rig is built
             force_rig = dict(force_rig)
         if handler == "automatic" and force_rig is None:
             raise ConfigurationError(f"{where}: load_handler = 'automatic' on a real robot needs a declared force rig "
-                                     "([hardware.force_rig] driver = 'module:callable'); masses hung by hand need "
+                                     "([hardware.force_rig] driver = '<installed driver>'); masses hung by hand need "
                                      "load_handler = 'operator'")
         if handler == "operator" and force_rig is not None:
             raise ConfigurationError(f"{where}: [hardware.force_rig] is declared but load_handler = 'operator'; "
