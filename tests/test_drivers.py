@@ -248,7 +248,7 @@ def test_an_allowed_raw_driver_runs_and_the_store_records_it(tmp_path, fake):
                                     progress=False, out=lambda s: None)
         assert res.n_experiments == 2
         # the operator saw what arming starts: the driver and the host it is given
-        assert f"force rig driver '{RAW}' (host='{fake.host}')" in asked[0]
+        assert f"force rig driver '{RAW}' (host='{fake.host}')" in asked[0] and f"wire on {dev.port}" in asked[0]
         with CampaignStore(store, create=False) as st:
             camp, exps, reads = st.campaign(), st.experiments(), st.readings()
         assert camp["config"]["allowed_drivers"] == [RAW]

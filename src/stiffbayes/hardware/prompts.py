@@ -205,6 +205,8 @@ def confirm_armed(rig, hw: HardwareConfig, confirm: Callable[[str], bool] | None
            f"{env.acc_cap:g} rad/s^2, TCP inside [{', '.join(f'{x:g}' for x in env.box_lo)}]..[{', '.join(f'{x:g}' for x in env.box_hi)}] m, "
            f"every point above z = {env.table_z + env.clearance:g} m. Keep clear of the workspace and keep a hand on the "
            "emergency stop.")
+    if hw.sensors:  # the devices it opens (a store's, on resume)
+        msg += " Serial sensors: " + ", ".join(f"{nm} on {t.get('port')}" for nm, t in hw.sensors.items()) + "."
     if hw.force_rig is not None:  # what arming will also start, with the keys it is given (a store's, on resume)
         kw = ", ".join(f"{k}={v!r}" for k, v in hw.force_rig.items() if k != "driver")
         msg += f" Loads are applied by the force rig driver {hw.force_rig['driver']!r} ({kw or 'no keys'})."
