@@ -119,7 +119,7 @@ def bench_scaling(sizes=(10, 100, 1000)):
 
 def bench_laplace_update(n_start=30, n_updates=10):
     from stiffbayes.data import table as data
-    from stiffbayes.inference.fits import laplace_start, laplace_update
+    from stiffbayes.inference.laplace import laplace_start, laplace_update
 
     full = dataset(3 * (n_start + n_updates), seed=99)
     frame = full.frame

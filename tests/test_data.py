@@ -15,6 +15,7 @@ import pytest
 
 import stiffbayes as sb
 from stiffbayes.data import table as data
+from stiffbayes.data.schema import joint_columns
 from stiffbayes.errors import ConfigurationError, DataError
 from stiffbayes.mechanics import sensors
 from stiffbayes.mechanics.loads import THESIS_LOAD, ForcePull, load_to_dict
@@ -108,7 +109,7 @@ def test_arrays(dataset):
         assert getattr(arr, name).shape == (m,)
     # every reading points at its experiment's pose and at its sensor
     np.testing.assert_array_equal(ids[arr.experiment], f["experiment"].to_numpy())
-    np.testing.assert_array_equal(arr.q[arr.experiment], f[list(data.joint_columns(6))].to_numpy())
+    np.testing.assert_array_equal(arr.q[arr.experiment], f[list(joint_columns(6))].to_numpy())
     np.testing.assert_array_equal(np.array(arr.sensor_names)[arr.sensor], f["sensor"].to_numpy())
     wire = arr.sensor == 1
     assert np.all(np.isnan(arr.sigma[wire])) and np.all(arr.sigma[arr.sensor == 0] == 2e-5)

@@ -17,14 +17,9 @@ import pytest
 import stiffbayes as sb
 from stiffbayes.data import table as data
 from stiffbayes.errors import ConfigurationError
-from stiffbayes.inference.fits import (
-    exact_linear_posterior,
-    fit,
-    fit_design,
-    laplace_fit,
-    laplace_start,
-    laplace_update,
-)
+from stiffbayes.inference.exact_linear import exact_linear_posterior
+from stiffbayes.inference.fits import fit, fit_design
+from stiffbayes.inference.laplace import laplace_fit, laplace_start, laplace_update
 from stiffbayes.inference.model import design_from_dataset
 from stiffbayes.inference.priors import default_prior
 from stiffbayes.mechanics import loads, sensors
@@ -95,7 +90,8 @@ def test_nuts_agrees_with_exact_linear(oracle_case):
     assert post.diagnostics()["divergences"] == 0
     _check_against_oracle(post, mean, sd, "nuts")
     # the same compiled sampler serves a second data set of the same padded shape
-    from stiffbayes.inference.fits import _Config, _nuts_runner, _tools_key
+    from stiffbayes.inference.mcmc import _nuts_runner
+    from stiffbayes.inference.potential import _Config, _tools_key
 
     before = _nuts_runner.cache_info().currsize
     ds2 = make_dataset(ds.meta.robot, 19, seed=8)  # 57 readings, same bucket of 64
@@ -130,7 +126,7 @@ def test_laplace_update_equals_a_full_fit_and_reuses_the_compilation(robot):
     first = data.Dataset(frame=frame[frame.experiment < 10].reset_index(drop=True), meta=full.meta)
     rest = data.Dataset(frame=frame[frame.experiment >= 10].reset_index(drop=True), meta=full.meta)
     st = laplace_start(first, num_draws=500)
-    from stiffbayes.inference.fits import _laplace_core
+    from stiffbayes.inference.laplace import _laplace_core
 
     n_before = _laplace_core.cache_info().currsize
     st2 = laplace_update(st, rest)
@@ -221,7 +217,7 @@ def test_inferred_sigma(robot):
 
 def test_psis_resampling_reproduces_the_target():
     """Draws from N(0, 1) reweighted to the target N(0.5, 0.8²): log w = log p - log q."""
-    from stiffbayes.inference.fits import _psis_resample
+    from stiffbayes.inference.laplace import _psis_resample
 
     rng = np.random.default_rng(0)
     x = rng.standard_normal(20000)

@@ -16,7 +16,7 @@ import stiffbayes as sb
 from stiffbayes.data import table as data
 from stiffbayes.errors import ConfigurationError, DataError
 from stiffbayes.hardware.sim import SimulatedRobot
-from stiffbayes.inference.fits import _Config, _model_info
+from stiffbayes.inference.potential import _Config, _model_info
 from stiffbayes.inference.model import (
     bucket_size,
     design_from_dataset,

@@ -13,6 +13,7 @@ from stiffbayes.campaign.export import export_table
 from stiffbayes.campaign.store import CampaignStore, integrity_check
 from stiffbayes.campaign.store_schema import StoreError
 from stiffbayes.data import table as sb_data
+from stiffbayes.data.schema import WRENCH_COLUMNS, columns_for, joint_columns
 from stiffbayes.errors import StiffbayesError
 from stiffbayes.kinematics.robots import load_robot
 from stiffbayes.mechanics.loads import ForcePull, HangingMass, wrench_base
@@ -102,12 +103,12 @@ def test_round_trip_to_measurement_table(tmp_path, robot):
             expected.append((i, q, w, "tracker", c, (u3 + d3)[c] - u3[c], 2e-5))
         expected.append((i, q, w, "wire", 0, (u1 + d1) - u1, np.nan))
     frame, side = store.readings_table()
-    assert list(frame.columns) == list(sb_data.columns_for(6, sigma=True))
+    assert list(frame.columns) == list(columns_for(6, sigma=True))
     assert len(frame) == len(expected)
     for row, (i, q, w, s, c, v, sig) in zip(frame.itertuples(index=False), expected):
         assert row.experiment == i and row.sensor == s and row.component == c
         np.testing.assert_array_equal([getattr(row, f"q{j + 1}_rad") for j in range(6)], q)
-        np.testing.assert_allclose([getattr(row, col) for col in sb_data.WRENCH_COLUMNS], w, rtol=1e-13, atol=1e-12)
+        np.testing.assert_allclose([getattr(row, col) for col in WRENCH_COLUMNS], w, rtol=1e-13, atol=1e-12)
         assert row.value == v
         assert (np.isnan(row.sigma) and np.isnan(sig)) or row.sigma == sig
     assert side["robot"] == "ur5" and set(side["sensors"]) == {"tracker", "wire"}
@@ -127,7 +128,7 @@ def test_round_trip_to_measurement_table(tmp_path, robot):
     back = ds.frame.reset_index(drop=True)
     pd.testing.assert_frame_equal(back[["experiment", "sensor", "component"]], frame[["experiment", "sensor", "component"]], check_dtype=False)
     np.testing.assert_array_equal(back["value"].to_numpy(), frame["value"].to_numpy())
-    np.testing.assert_array_equal(back[list(sb_data.joint_columns(6))].to_numpy(), frame[list(sb_data.joint_columns(6))].to_numpy())
+    np.testing.assert_array_equal(back[list(joint_columns(6))].to_numpy(), frame[list(joint_columns(6))].to_numpy())
     assert sensor_to_dict(ds.meta.sensors["tracker"]) == sensor_to_dict(SENSORS["tracker"])
 
 

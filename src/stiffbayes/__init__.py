@@ -71,7 +71,7 @@ _LAZY = {
     "blind_joints": "mechanics.sensors",
     # data and the thesis's methods
     "Dataset": "data.table",
-    "Meta": "data.table",
+    "Meta": "data.sidecar",
     "read_table": "data.table",
     "write_table": "data.table",
     "make_dataset": "data.table",
@@ -99,8 +99,8 @@ _LAZY = {
     "export_table": "campaign.export",
     # inference and posteriors
     "fit": "inference.fits",
-    "laplace_start": "inference.fits",
-    "laplace_update": "inference.fits",
+    "laplace_start": "inference.laplace",
+    "laplace_update": "inference.laplace",
     "Posterior": "inference.posterior",
     "Prior": "inference.priors",
     "default_prior": "inference.priors",

@@ -22,12 +22,13 @@ def export_table(store_path, out) -> tuple[Path, Path]:
     ----------
     store_path : the campaign store
     out : the table path (``.csv`` or ``.parquet``); the sidecar TOML goes beside it
-        (``data.csv`` -> ``data.toml``, :func:`stiffbayes.data.table.sidecar_path`).
+        (``data.csv`` -> ``data.toml``, :func:`stiffbayes.data.sidecar.sidecar_path`).
 
     Written by :func:`stiffbayes.data.table.write_table` (validated, atomic). The ``sigma``
     column is left out when no reading has one. Returns (table path, sidecar path).
     """
     from stiffbayes.data import table as _data
+    from stiffbayes.data.sidecar import Meta
     from stiffbayes.kinematics.robots import load_robot
     from stiffbayes.mechanics.loads import load_from_dict
     from stiffbayes.mechanics.sensors import sensor_from_dict
@@ -43,5 +44,5 @@ def export_table(store_path, out) -> tuple[Path, Path]:
         for name, table in sidecar["sensors"].items()
     }
     loads = {name: load_from_dict(table, where=f"{where}: {name}") for name, table in sidecar.get("loads", {}).items()}
-    meta = _data.Meta(robot=robot, robot_ref=sidecar["robot"], sensors=sensors, loads=loads, source=None)
+    meta = Meta(robot=robot, robot_ref=sidecar["robot"], sensors=sensors, loads=loads, source=None)
     return _data.write_table(_data.Dataset(frame=frame.reset_index(drop=True), meta=meta), out)

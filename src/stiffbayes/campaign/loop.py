@@ -217,7 +217,7 @@ class _Fitter:
     """Laplace updates of the posterior from the store's measured experiments."""
 
     def __init__(self, rig, prior, settings):
-        from stiffbayes.data.table import Meta
+        from stiffbayes.data.sidecar import Meta
 
         self.rig, self.prior, self.s = rig, prior, settings
         self.meta = Meta(robot=rig.robot, robot_ref=rig.robot_ref, sensors=dict(rig.sensors), loads={}, source=None)
@@ -230,7 +230,7 @@ class _Fitter:
 
     def update(self, frame_new, step: int):
         """Add the rows of new experiments; returns (log-k draws, identified mask)."""
-        from stiffbayes.inference.fits import laplace_start, laplace_update
+        from stiffbayes.inference.laplace import laplace_start, laplace_update
 
         if len(frame_new) == 0 and self.state is None:
             return self.prior_draws(step), np.zeros(self.rig.robot.n_joints, bool)

@@ -99,7 +99,8 @@ def _posterior_from_store(path: Path):
         return Posterior.from_netcdf(f["posterior_path"])
     if len(frame) == 0:
         raise DataError(f"{path}: the store holds no measured experiment and no posterior to report")
-    from stiffbayes.data.table import Dataset, Meta
+    from stiffbayes.data.sidecar import Meta
+    from stiffbayes.data.table import Dataset
     from stiffbayes.inference.fits import fit
     from stiffbayes.kinematics.robots import load_robot
     from stiffbayes.mechanics.sensors import sensor_from_dict

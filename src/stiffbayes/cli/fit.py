@@ -250,7 +250,8 @@ def fit_command(
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show sampler progress on stderr."),
 ) -> None:
     """Fit a measurement table; write the posterior (or estimate) atomically with --out."""
-    from stiffbayes.data.table import read_meta, read_table
+    from stiffbayes.data.sidecar import read_meta
+    from stiffbayes.data.table import read_table
 
     p = _prob(prob)
     s = _int(seed, "--seed", 0)

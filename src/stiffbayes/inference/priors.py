@@ -244,7 +244,7 @@ def prior_from_meta(meta, *, where: str | None = None) -> Prior:
     > 0; ``sigma_family`` ("lognormal" | "halfnormal"); ``space``;
     ``[prior.sigma.<sensor>]`` with ``median``/``log_sd`` per sensor.
 
-    ``meta`` is a :class:`stiffbayes.data.table.Meta` (attributes ``robot`` and ``prior``,
+    ``meta`` is a :class:`stiffbayes.data.sidecar.Meta` (attributes ``robot`` and ``prior``,
     a dict or None) or a plain mapping with those keys.
     """
     robot = meta["robot"] if isinstance(meta, Mapping) else meta.robot
