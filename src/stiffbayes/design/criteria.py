@@ -51,6 +51,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from stiffbayes._buckets import bucket, pad_rows
 from stiffbayes.errors import ConfigurationError
 from stiffbayes.kinematics.chain import fk, jacobian_base
 from stiffbayes.mechanics.loads import force_and_offset
@@ -183,9 +184,9 @@ def design_matrices(robot, sensors, q, loads, *, whiten: bool = True):
     rows of sensor k divided by σ_k when ``whiten`` (R^{-1/2} H).
     """
     sens, _ = _sensor_tuple(sensors)
-    qa = jnp.asarray(_candidates(q, robot.n_joints))
+    qa = _candidates(q, robot.n_joints)
     force, offset = _load_arrays(robot, loads)
-    h = _whitened_design_jit(robot, sens, force, offset, qa)
+    h = _whitened_design_jit(robot, sens, force, offset, _padded(qa))[: qa.shape[0]]
     if not whiten:
         sig = jnp.concatenate([jnp.full((s.n_components,), s.sigma) for s in sens])
         h = h * sig[:, None]
@@ -376,13 +377,18 @@ def _prepare(draws, robot, sensors, q, loads, cov):
     qa = _candidates(q, n)
     force, offset = _load_arrays(robot, loads)
     c = posterior_covariance(d, cov)
-    return d, sens, names, jnp.asarray(qa), force, offset, c
+    return d, sens, names, qa, force, offset, c
+
+
+def _padded(qa: np.ndarray) -> jnp.ndarray:
+    """Candidates padded to a bucket size (few compiled shapes; the caller slices ``[:C]``)."""
+    return jnp.asarray(pad_rows(qa, bucket(qa.shape[0])))
 
 
 def _linear(kind, draws, robot, sensors, q, loads, cov, batch_size, task_h=None):
     d, sens, _, qa, force, offset, c = _prepare(draws, robot, sensors, q, loads, cov)
     ctx = _context(kind, d, c, task_h)
-    return np.asarray(_linear_scores(kind, robot, sens, force, offset, qa, ctx, int(batch_size)))
+    return np.asarray(_linear_scores(kind, robot, sens, force, offset, _padded(qa), ctx, int(batch_size)))[: qa.shape[0]]
 
 
 def criterion_a(draws, robot, sensors, q, loads, *, cov=None, batch_size: int = 128):
@@ -461,7 +467,8 @@ def criterion_eig(draws, robot, sensors, q, loads, *, n_outer: int = EIG_OUTER, 
     n = robot.n_joints
     d = _draws(draws, n)
     sens, _ = _sensor_tuple(sensors)
-    qa = jnp.asarray(_candidates(q, n))
+    qa = _candidates(q, n)
+    n_cand = qa.shape[0]
     force, offset = _load_arrays(robot, loads)
     rng = np.random.default_rng(seed)
     m_rows = sum(s.n_components for s in sens)
@@ -475,8 +482,9 @@ def criterion_eig(draws, robot, sensors, q, loads, *, n_outer: int = EIG_OUTER, 
     x_outer = np.exp(-pool_o[rng.integers(0, pool_o.shape[0], size=int(n_outer))])
     x_inner = np.exp(-pool_i[rng.integers(0, pool_i.shape[0], size=int(n_inner))])
     noise = rng.standard_normal((int(n_outer), m_rows))
-    mean, se = _eig_scores(robot, sens, force, offset, qa, jnp.asarray(x_outer), jnp.asarray(x_inner), jnp.asarray(noise), int(batch_size))
-    return (np.asarray(mean), np.asarray(se)) if return_se else np.asarray(mean)
+    mean, se = _eig_scores(robot, sens, force, offset, _padded(qa), jnp.asarray(x_outer), jnp.asarray(x_inner), jnp.asarray(noise), int(batch_size))
+    mean, se = np.asarray(mean)[:n_cand], np.asarray(se)[:n_cand]
+    return (mean, se) if return_se else mean
 
 
 #: the criteria by name (same positional signature)
@@ -508,7 +516,7 @@ def variance_reduction(draws, robot, sensors, q, loads, *, cov=None, batch_size:
     """
     d, sens, _, qa, force, offset, c = _prepare(draws, robot, sensors, q, loads, cov)
     ctx = _context("A", d, c)
-    return np.asarray(_linear_scores("reduction", robot, sens, force, offset, qa, ctx, int(batch_size)))
+    return np.asarray(_linear_scores("reduction", robot, sens, force, offset, _padded(qa), ctx, int(batch_size)))[: qa.shape[0]]
 
 
 def linear_gaussian_eig(g, cov, r) -> np.ndarray:

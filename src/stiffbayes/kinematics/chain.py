@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from stiffbayes._buckets import bucket, pad_rows
 from stiffbayes.errors import ConfigurationError
 from stiffbayes.kinematics import _native
 from stiffbayes.kinematics.robot import Robot
@@ -403,7 +404,15 @@ def _batched(core, *, native=None):
 
     def run(robot: Robot, q):
         batch = q.shape[:-1]
-        out = run_flat(_shared(robot), q.reshape((-1, q.shape[-1])))
+        flat = q.reshape((-1, q.shape[-1]))
+        b = flat.shape[0]
+        if not _is_traced(flat) and b > 1:
+            # a concrete batch of several poses: pad to a bucket (few compiled shapes, the
+            # persistent cache keeps them); rows are independent, so the real rows'
+            # results are bit-identical to an unpadded call. Single poses stay unpadded.
+            out = run_flat(_shared(robot), pad_rows(flat, bucket(b)))[:b]
+        else:
+            out = run_flat(_shared(robot), flat)
         return out.reshape(batch + out.shape[1:])
 
     return run
