@@ -102,7 +102,7 @@ def test_design_rows_are_the_sensor_design_matrix(robot, poses):
     prior = default_prior(robot)
     d = design_from_dataset(ds, prior)
     m = len(ds.frame)
-    assert d.n_rows == m and d.n_padded == bucket_size(m) and d.n_padded >= 16
+    assert d.n_rows == m and d.n_padded == bucket_size(m) and d.n_padded >= 64
     arr = ds.arrays()
     w = np.asarray(arr.wrench)
     rows = d.rows()
@@ -122,7 +122,7 @@ def test_design_rows_are_the_sensor_design_matrix(robot, poses):
     # the linear design carries no geometry: its shapes do not depend on the experiments
     assert d.q.shape == (1, 6) and not d.has_geometry
     de = design_from_dataset(ds, prior, forward="exact")
-    assert de.q.shape == (bucket_size(poses.shape[0], minimum=4), 6) and len(de.sensors) == 2
+    assert de.q.shape == (bucket_size(poses.shape[0]), 6) and len(de.sensors) == 2
 
 
 def test_unidentified_joints(robot, poses):

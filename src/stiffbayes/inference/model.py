@@ -46,6 +46,7 @@ import numpy as np
 import numpyro
 import numpyro.distributions as dist
 
+from stiffbayes._buckets import MIN_BUCKET
 from stiffbayes.errors import ConfigurationError, DataError
 from stiffbayes.inference.priors import Prior
 
@@ -68,12 +69,15 @@ STUDENT_T_NU = 4.0
 #: a joint is identified when the data's Fisher information on log k_j exceeds this
 #: fraction of the prior's (1 / s_j²)
 IDENTIFIED_INFO_RATIO = 1e-3
-_MIN_BUCKET = 16
+#: rows and poses are padded to at least this many (one compiled shape for a whole
+#: demo-sized campaign: its 3..60 readings all fit 64)
+_MIN_BUCKET = MIN_BUCKET
 _HALFNORMAL_MEDIAN = 0.6744897501960817
 
 
 def bucket_size(m: int, minimum: int = _MIN_BUCKET) -> int:
-    """Padded length for ``m`` rows: the next power of two, at least ``minimum``."""
+    """Padded length for ``m`` rows: the next power of two, at least ``minimum``
+    (:func:`stiffbayes._buckets.bucket` without its upper limit: a fit's rows are always padded)."""
     m = max(int(m), 1)
     return max(int(minimum), 1 << (m - 1).bit_length())
 
@@ -270,7 +274,7 @@ def design_from_rows(
     size = m if pad is False else (bucket_size(m) if pad is True else int(pad))
     if size < m:
         raise ConfigurationError(f"argument 'pad': {size} rows is fewer than the {m} readings")
-    e_size = q.shape[0] if (pad is False or not geometry) else bucket_size(q.shape[0], minimum=4)
+    e_size = q.shape[0] if (pad is False or not geometry) else bucket_size(q.shape[0])
 
     def padrows(a, fill):
         out = np.full((size,) + a.shape[1:], fill, dtype=a.dtype)
@@ -325,7 +329,6 @@ def _force_and_point(robot, q, wrench, loads=None):
     force (E, 3), offset_tool (E, 3), case (E,) int load-case index (the matched
     load's index, else groups of equal force magnitude)
     """
-    from stiffbayes.kinematics.chain import fk
 
     q = np.asarray(q, dtype=np.float64)
     wrench = np.asarray(wrench, dtype=np.float64)
@@ -384,7 +387,7 @@ def design_rows(robot, sensor, q, wrench) -> np.ndarray:
     q = np.asarray(q, dtype=np.float64)
     wrench = np.asarray(wrench, dtype=np.float64)
     e = q.shape[0]
-    size = bucket_size(e, minimum=4)
+    size = bucket_size(e)
     qp = np.concatenate([q, np.repeat(q[:1], size - e, axis=0)]) if size > e else q
     wp = np.concatenate([wrench, np.zeros((size - e, 6))]) if size > e else wrench
     return np.asarray(_DM_JIT(robot, sensor, jnp.asarray(qp), jnp.asarray(wp)))[:e]
