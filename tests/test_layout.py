@@ -15,7 +15,7 @@ import pytest
 SRC = Path(__file__).resolve().parents[1] / "src" / "stiffbayes"
 
 #: private helpers every stage may use; they import nothing of the package but each other
-CORE = {"errors", "_io", "_validate"}
+CORE = {"errors", "_io", "_validate", "_cache", "_buckets"}
 
 #: stage -> the stages it may import, in the order of the pipeline (README "Layout")
 ALLOWED: dict[str, set[str]] = {
@@ -145,6 +145,50 @@ def test_no_import_cycles():
         if colour.get(m, 0) == 0:
             visit(m)
     assert not cycles, "import cycles:\n" + "\n".join(cycles)
+
+
+#: the stages whose ``__init__`` enables float64 and the compilation cache (stiffbayes._cache)
+CONFIGURED = ("kinematics", "mechanics", "inference", "design")
+
+
+def _top_imports(path: Path) -> tuple[bool, set[str]]:
+    """(imports JAX at its top, the stiffbayes modules it imports at its top)."""
+    tree = ast.parse(path.read_text())
+    heavy = ("jax", "numpyro", "equinox", "optimistix")
+    uses, targets = False, set()
+    for n in tree.body:
+        if isinstance(n, ast.Import):
+            uses |= any(a.name.split(".")[0] in heavy for a in n.names)
+            targets |= {a.name for a in n.names if a.name.startswith("stiffbayes.")}
+        elif isinstance(n, ast.ImportFrom) and n.module:
+            uses |= n.module.split(".")[0] in heavy
+            if n.module.startswith("stiffbayes."):
+                targets |= {n.module} | {f"{n.module}.{a.name}" for a in n.names}
+    return uses, targets
+
+
+def test_jax_is_configured_before_any_module_computes():
+    # a module that imports JAX at its top must run after a configured stage's __init__:
+    # it is in one, or imports (at its own top, directly or through another module) one
+    for stage in CONFIGURED:
+        assert "_cache.configure()" in (SRC / stage / "__init__.py").read_text(), stage
+    modules = _modules()
+    memo: dict[str, bool] = {}
+
+    def configured(mod: str) -> bool:
+        if mod in memo:
+            return memo[mod]
+        memo[mod] = False
+        ok = _stage(mod) in CONFIGURED
+        if not ok:
+            _, targets = _top_imports(modules[mod])
+            ok = any(configured(r) for t in targets if (r := _resolve(t, modules)) and r != mod)
+        memo[mod] = ok
+        return ok
+
+    bad = [m for m, p in modules.items()
+           if _top_imports(p)[0] and m.split(".")[-1] not in ("_cache", "_validate") and not configured(m)]
+    assert not bad, f"modules that import JAX without a configured stage first: {bad}"
 
 
 def test_nothing_imports_the_fakes_but_the_cli():
