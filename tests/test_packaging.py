@@ -161,7 +161,7 @@ def _run(cmd, cwd, env, what):
 
 @pytest.mark.skipif(
     os.environ.get("STIFFBAYES_SMOKE_RANGES") != "1",
-    reason="the fresh install from the ranges runs in `make smoke-ranges` (CI: after make test)",
+    reason="the fresh install from the ranges runs with STIFFBAYES_SMOKE_RANGES=1 (`make smoke-ranges`; .ci/run sets it)",
 )
 def test_fresh_install_from_the_ranges_runs_the_smoke_subset(tmp_path):
     # the files a source distribution holds, without the editable build's artefacts
