@@ -54,6 +54,7 @@ import numpy as np
 from stiffbayes.data.sidecar import _robot_ref
 from stiffbayes.data.table import load_dataset
 from stiffbayes.errors import ConfigurationError
+from stiffbayes.inference.checks import experiment_covariates, model_checks
 from stiffbayes.inference.exact_linear import _exact_linear
 from stiffbayes.inference.idata import _fixed_sigmas, _to_idata
 from stiffbayes.inference.laplace import laplace_fit
@@ -67,6 +68,7 @@ __all__ = [
     "fit",
     "fit_design",
     "sample_design",
+    "dataset_check_context",
     "METHODS",
 ]
 
@@ -133,6 +135,7 @@ def fit(
     prior.check_joints(robot.n_joints)
     check_options(likelihood, forward, load_scale_sd)
     design = design_from_dataset(dataset, prior, sigma=sigma, forward=forward)
+    checks_context = dataset_check_context(dataset)
     return fit_design(
         design,
         prior,
@@ -148,8 +151,17 @@ def fit(
         robot=robot,
         sensors=dataset.meta.sensors,
         robot_ref=_robot_ref(dataset.meta),
+        checks=checks_context,
         **options,
     )
+
+
+def dataset_check_context(dataset) -> dict:
+    """What :func:`~stiffbayes.inference.checks.model_checks` needs of a data set beyond the
+    design: the experiment ids and the per-experiment covariates of the diagnosis."""
+    arrays = dataset.arrays()
+    tau_g, tau_l, load = experiment_covariates(dataset.meta.robot, arrays.q, arrays.wrench)
+    return {"experiment_ids": dataset.experiment_ids(), "covariates": {"tau_g": tau_g, "tau_load": tau_l, "load": load}}
 
 
 def fit_design(
@@ -169,9 +181,15 @@ def fit_design(
     sensors=None,
     robot_ref=None,
     log_likelihood: bool = True,
+    checks: bool | dict = True,
     **options,
 ) -> Posterior:
-    """:func:`fit` on a prebuilt :class:`Design` (what SBC and campaigns reuse)."""
+    """:func:`fit` on a prebuilt :class:`Design` (what SBC and campaigns reuse).
+
+    ``checks``: compute the model checks (:mod:`stiffbayes.inference.checks`) and keep
+    them in ``Posterior.checks``; True (experiment indices, no covariates), False (skip),
+    or a dict with ``experiment_ids`` and ``covariates`` (:func:`dataset_check_context`).
+    """
     if method not in METHODS:
         raise ConfigurationError(f"argument 'method': must be one of {', '.join(METHODS)}, got {method!r}")
     check_options(likelihood, forward, load_scale_sd)
@@ -185,6 +203,12 @@ def fit_design(
     info.update(likelihood=cfg.likelihood, forward=cfg.forward, load_scale_sd=cfg.load_scale_sd)
     info["sigma_fixed"] = _fixed_sigmas(design)
     idata = _to_idata(design, prior, cfg, samples, stats, log_likelihood=log_likelihood)
+    checked = None
+    if checks is not False:
+        t1 = time.perf_counter()
+        ctx = checks if isinstance(checks, dict) else {}
+        checked = model_checks(design, samples, cfg, seed=seed, **ctx)
+        info["checks_wall_s"] = time.perf_counter() - t1
     return Posterior(
         idata,
         method=method,
@@ -194,6 +218,7 @@ def fit_design(
         identified=np.asarray(design.identified),
         robot_ref=robot_ref,
         info=info,
+        checks=checked,
     )
 
 

@@ -94,9 +94,12 @@ class Posterior:
     identified : (n,) bool
     info : dict, method-specific details (JSON-ready), e.g. the exact-linear
         truncation fraction or the Laplace optimiser's steps
+    checks : dict or None, the model checks of :mod:`stiffbayes.inference.checks`
+        (``ppc_p``, ``pareto_k_max``, ``outliers``, ``misfit``, ``diagnosis``, ...)
     """
 
-    def __init__(self, idata, *, method, robot=None, sensors=None, prior=None, identified=None, robot_ref=None, info=None):
+    def __init__(self, idata, *, method, robot=None, sensors=None, prior=None, identified=None, robot_ref=None, info=None,
+                 checks=None):
         self.idata = idata
         self.method = str(method)
         self.robot = robot
@@ -106,6 +109,7 @@ class Posterior:
         self.identified = np.ones(n, bool) if identified is None else np.asarray(identified, bool).reshape(n)
         self.robot_ref = robot_ref if robot_ref is not None else (robot.name if robot is not None else None)
         self.info = dict(info or {})
+        self.checks = None if checks is None else dict(checks)
         self._sync_attrs()
 
     # ----------------------------------------------------------------- draws
@@ -300,7 +304,7 @@ class Posterior:
             )
         diag = self.diagnostics()
         diag["prob"] = df.attrs["prob"]
-        return {"method": self.method, "joints": joints, "sigma": self.sigma_summary(prob), "diagnostics": diag}
+        return {"method": self.method, "joints": joints, "sigma": self.sigma_summary(prob), "diagnostics": diag, "checks": self.checks}
 
     # ------------------------------------------------------------ prediction
     def predict_deflection(self, q, load, sensor=None, prob: float = 0.95, *, num_draws: int = 400, seed: int = 0) -> Prediction:
@@ -350,6 +354,7 @@ class Posterior:
                 "prior": None if self.prior is None else prior_to_dict(self.prior),
                 "identified": [bool(b) for b in self.identified],
                 "info": self.info,
+                "checks": self.checks,
             }
         )
 
@@ -401,6 +406,7 @@ class Posterior:
             identified=meta.get("identified"),
             robot_ref=meta.get("robot_ref"),
             info=meta.get("info"),
+            checks=meta.get("checks"),
         )
 
     def __repr__(self) -> str:

@@ -1,0 +1,130 @@
+"""Calibration of the model checks (stiffbayes.inference.checks): false alarms and power.
+
+Simulates N well-specified linear data sets (UR5, a point tracker, half force pulls and
+half hanging masses at random poses, Gaussian noise of known σ) and fits each with the
+exact conjugate posterior (known σ) and with the Laplace approximation (σ inferred);
+the rate at which ``checks["misfit"]`` fires is the false-alarm rate (target ≤ 5 %).
+Then the power against misspecifications the linear-spring model does not have:
+
+- ``load_scale``: the load of half the experiments is 10 % heavier than the table says;
+- ``quadratic``: every joint deflects δq_j = x_j τ_j (1 + |τ_j| / τ_ref,j) with τ_ref,j
+  the largest |τ_j| of the data set over 0.2 (a 20 % stiffening curve at the largest torque);
+- ``outlier``: one reading 20 σ off;
+- ``gravity_joint2``: joint 2 softens with its gravity torque, x_2 (1 + 0.3 (|τ_g,2| − mean) / sd).
+
+Usage: ``python experiments/model_checks_calibration.py [N] [--out results/model_checks.json]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+import stiffbayes as sb
+from stiffbayes.data import table as data
+from stiffbayes.inference.fits import fit
+from stiffbayes.inference.priors import default_prior
+from stiffbayes.kinematics.chain import jacobian_base
+from stiffbayes.mechanics import loads, sensors
+from stiffbayes.mechanics.elastostatics import gravity_torques
+
+K_TRUE = np.array([1.2e5, 0.8e5, 4.0e4, 1.5e4, 0.9e4, 1.1e4])
+SIGMA = 2e-6
+KINDS = ("none", "load_scale", "quadratic", "outlier", "gravity_joint2")
+
+
+def simulate(robot, n_exp, seed, kind="none", *, sigma=SIGMA, sidecar_sigma=True):
+    """A data set of ``n_exp`` experiments (3 readings each) with misspecification ``kind``."""
+    rng = np.random.default_rng(seed)
+    q = rng.uniform(-2.2, 2.2, (n_exp, 6))
+    pull = loads.ForcePull(40.0, (1.0, 0.4, 0.2), (0.2, 0.1, 0.0))
+    mass = loads.HangingMass(4.0, (0.3, 0.0, 0.1))
+    half = n_exp // 2
+    w = np.concatenate([np.asarray(loads.wrench_base(robot, pull, q[:half])), np.asarray(loads.wrench_base(robot, mass, q[half:]))])
+    tr = sensors.PointTracker((0.1, 0.0, 0.05), sigma=sigma if sidecar_sigma else None)
+    w_true = w.copy()
+    if kind == "load_scale":
+        w_true[half:] *= 1.10
+    tau = np.einsum("eki,ek->ei", np.asarray(jacobian_base(robot, q)), w_true)
+    h = np.asarray(sensors.design_matrix(robot, tr, q, w_true))  # (E, 3, n) = A diag(tau)
+    a = h / np.where(np.abs(tau) > 1e-12, tau, 1e-12)[:, None, :]
+    x = np.broadcast_to(1.0 / K_TRUE, tau.shape).copy()
+    if kind == "quadratic":
+        ref = np.max(np.abs(tau), axis=0) / 0.2
+        x = x * (1.0 + np.abs(tau) / ref)
+    if kind == "gravity_joint2":
+        tg = np.abs(np.asarray(gravity_torques(robot, q))[:, 1])
+        x[:, 1] *= 1.0 + 0.3 * (tg - tg.mean()) / tg.std()
+    y = np.einsum("ekn,en->ek", a, tau * x) + sigma * rng.standard_normal((n_exp, 3))
+    truth = {}
+    if kind == "outlier":
+        i = int(rng.integers(y.size))
+        y.reshape(-1)[i] += 20 * sigma
+        truth["outlier_experiment"] = i // 3
+    return data.make_dataset(robot, {"tracker": tr}, q, w, {"tracker": y}), truth
+
+
+def run(n_sets, n_exp=20, methods=("exact-linear", "laplace"), kinds=KINDS, n_power=None, sigma=SIGMA):
+    robot = sb.load_robot("ur5")
+    prior = default_prior(robot, space="compliance")
+    out = {"n_experiments": n_exp, "readings": 3 * n_exp, "sigma": sigma, "results": {}}
+    for method in methods:
+        for kind in kinds:
+            n = n_sets if kind == "none" else (n_power or n_sets)
+            fired, reasons, ppc, wall, right, failed, diags = 0, {}, [], [], 0, 0, {}
+            for s in range(n):
+                ds, truth = simulate(robot, n_exp, 10_000 + s, kind, sigma=sigma, sidecar_sigma=(method == "exact-linear"))
+                t0 = time.perf_counter()
+                try:
+                    post = fit(ds, method=method, prior=prior, num_chains=1, num_samples=2000, seed=s, progress=False)
+                except sb.StiffbayesError:  # e.g. exact-linear on a set that does not bound a stiffness
+                    failed += 1
+                    continue
+                wall.append(time.perf_counter() - t0)
+                c = post.checks
+                fired += bool(c["misfit"])
+                if c["diagnosis"]:
+                    lab = c["diagnosis"].split(" (r =")[0]
+                    diags[lab] = diags.get(lab, 0) + 1
+                ppc.append(c["ppc_p"])
+                for r in c["reasons"]:
+                    key = r.split(" p =")[0].split(" (")[0].split(" in experiment")[0].split(" with the")[0]
+                    key = "".join(ch for ch in key if not ch.isdigit()).strip()
+                    reasons[key] = reasons.get(key, 0) + 1
+                if kind == "outlier":
+                    right += c["outliers"] == [truth["outlier_experiment"]]
+                if kind == "gravity_joint2":
+                    right += bool(c["diagnosis"]) and "joint 2" in c["diagnosis"]
+            n = n - failed
+            res = {"n": n, "failed_fits": failed, "misfit_rate": fired / n, "reasons": reasons, "ppc_p_quantiles": np.quantile(ppc, [0.01, 0.05, 0.5]).tolist(),
+                   "fit_wall_s_median": float(np.median(wall)),
+                   "diagnoses": dict(sorted(diags.items(), key=lambda kv: -kv[1])[:3])}
+            if kind in ("outlier", "gravity_joint2"):
+                res["named_right"] = right / n
+            out["results"][f"{method}/{kind}"] = res
+            print(f"{method:13s} {kind:15s} n={n:4d} misfit rate {fired / n:6.3f}  {reasons}" + (f"  named right {right / n:.3f}" if "named_right" in res else "")
+                  + f"  top diagnosis {next(iter(res['diagnoses']), None)}", flush=True)
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser()
+    ap.add_argument("n", nargs="?", type=int, default=200)
+    ap.add_argument("--power", type=int, default=None, help="data sets per misspecification (default n)")
+    ap.add_argument("--methods", default="exact-linear,laplace")
+    ap.add_argument("--sigma-scale", type=float, default=1.0, help="noise sd as a multiple of 2e-6 m")
+    ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "model_checks.json"))
+    a = ap.parse_args(argv)
+    out = run(a.n, methods=tuple(a.methods.split(",")), n_power=a.power, sigma=SIGMA * a.sigma_scale)
+    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(a.out).write_text(json.dumps(out, indent=2))
+    print(f"wrote {a.out}")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,466 @@
+r"""Checks that say when the stiffness model does not fit the data (issue 12).
+
+Every Bayesian fit gets a ``checks`` dict (:func:`model_checks`), JSON-ready:
+
+Posterior predictive χ² check
+    For each posterior draw θ_s (compliances, σ, load factors) the mean μ_s = μ(θ_s)
+    and noise scale σ_s of every reading give the discrepancy
+
+    .. math:: T(y, \theta_s) = \sum_i \Big(\frac{y_i - \mu_{s,i}}{\sigma_{s,i}}\Big)^2
+
+    (over all readings and per sensor), and the predictive p-value
+    p = P(T(y^{rep}, θ) ≥ T(y, θ) | y) with y^rep ~ p(y | θ_s) (Gelman, Meng & Stern
+    1996). For the normal likelihood T(y^rep, θ_s) ~ χ²_m exactly, so the indicator is
+    replaced by its conditional expectation p = mean_s Q_{χ²_m}(T(y, θ_s))
+    (Rao-Blackwellised: same expectation, no replicate noise); for the Student-t
+    likelihood y^rep is drawn. With σ inferred each draw uses its own σ_s.
+Standardized residuals
+    r_i = (y_i − μ̄_i) / σ̄_i with μ̄ the posterior mean prediction and σ̄_i² the posterior
+    mean of σ_i², and the leave-one-out version
+
+    .. math:: r^{loo}_i = \frac{y_i - E_{loo}[\mu_i]}{\sqrt{E_{loo}[\sigma_i^2] + Var_{loo}[\mu_i]}}
+
+    with E_loo the PSIS-weighted average over the draws (weights ∝ 1/p(y_i | θ_s),
+    Pareto-smoothed, :func:`arviz.psislw`): y_i is judged by a fit that did not see it,
+    so one large outlier does not hide itself.
+PSIS-LOO
+    :func:`arviz.loo` (pointwise) on the pointwise log-likelihood: elpd_loo, p_loo, the
+    Pareto k̂ of every reading; k̂ > 0.7 marks readings the fit leans on too hard.
+Outliers
+    readings with |r^loo_i| > z_α, z_α = Φ⁻¹(1 − α / (2 m)) (Bonferroni over the m
+    readings at family-wise α = :data:`ALPHA_OUTLIER`), named by their experiment id.
+Diagnosis
+    For a misfit localised in joint j whose compliance varies with a covariate z of the
+    experiment (gravity torque, load torque), the residual is r_i ≈ β g_ij (z_e(i) − z̄)
+    with g_ij = H_ij x̄_j / σ̄_i (the reading's sensitivity to a relative change of
+    x_j). For global covariates (load magnitude, experiment index = drift) the
+    regressors are (z − z̄) (an offset) and (μ̄_i / σ̄_i)(z − z̄) (a gain). Each
+    regressor u is projected off the span of the columns g_·j and a constant (what the
+    fit itself absorbs), u⊥, and its correlation (without the flagged outliers when they
+    are at most max(2, m/20): isolated gross errors) c = r·u⊥ / (|r| |u⊥|) is tested by
+    t = c √(ν / (1 − c²)), ν = m − rank − 1; significant when its two-sided p-value is
+    below α / K over the K regressors (α = :data:`ALPHA_DIAGNOSIS`). The strongest
+    significant one is named ("residuals grow with the gravity torque of joint 2
+    (r = 0.71)").
+Verdict
+    ``misfit`` = overall p < :data:`ALPHA_PPC`, or a sensor's p < :data:`ALPHA_SENSOR`
+    / S (Bonferroni over S sensors), or an outlier, or at least :data:`KHAT_COUNT`
+    readings with k̂ > :data:`KHAT_BAD`, or a significant diagnosis. Each part is a
+    test at about 1 % or less; the posterior predictive p-value is conservative (θ is
+    fitted to y), so together they stay under the 5 % false-alarm budget. Calibrated by
+    simulation (``experiments/model_checks_calibration.py``, numbers in its JSON).
+"""
+
+from __future__ import annotations
+
+import functools
+import warnings
+
+import numpy as np
+from scipy import stats
+
+__all__ = [
+    "model_checks",
+    "ppc_chi2",
+    "standardized_residuals",
+    "loo_checks",
+    "outlier_threshold",
+    "find_outliers",
+    "diagnose",
+    "experiment_covariates",
+    "misfit_message",
+    "ALPHA_PPC",
+    "ALPHA_SENSOR",
+    "ALPHA_OUTLIER",
+    "ALPHA_DIAGNOSIS",
+    "KHAT_BAD",
+    "KHAT_COUNT",
+]
+
+#: overall posterior predictive p-value below this is a misfit
+ALPHA_PPC = 0.01
+#: family-wise level of the per-sensor p-values (Bonferroni over the sensors)
+ALPHA_SENSOR = 0.01
+#: family-wise false-alarm rate of the outlier flag per data set (Bonferroni over readings)
+ALPHA_OUTLIER = 0.01
+#: family-wise level of the residual diagnosis (Bonferroni over the regressors)
+ALPHA_DIAGNOSIS = 0.01
+#: Pareto k̂ above this marks a reading the fit leans on too hard
+KHAT_BAD = 0.7
+#: this many readings with k̂ > KHAT_BAD make a misfit
+KHAT_COUNT = 3
+#: at most this many draws enter the checks of an exact-forward fit (each costs a solve)
+EXACT_DRAWS = 256
+
+
+# ------------------------------------------------------------------ the pieces
+def ppc_chi2(y, mu, sigma, groups=None, *, likelihood="normal", nu=4.0, seed=0):
+    r"""Posterior predictive p-value of the χ² discrepancy (module docstring).
+
+    Parameters
+    ----------
+    y : (m,) readings; mu : (S, m) predicted means per draw; sigma : (S, m) or (m,) noise sd
+    groups : (m,) int, optional: a p-value per group (sensor) as well
+    likelihood : "normal" (exact χ²_m tail, Rao-Blackwellised) or "student_t" (replicates)
+
+    Returns
+    -------
+    p : float, overall; p_groups : dict group -> float; t_obs : (S,) T(y, θ_s)
+    """
+    y = np.asarray(y, np.float64)
+    mu = np.atleast_2d(np.asarray(mu, np.float64))
+    sigma = np.broadcast_to(np.asarray(sigma, np.float64), mu.shape)
+    z2 = ((y[None, :] - mu) / sigma) ** 2
+    rng = np.random.default_rng(seed)
+    zrep2 = None if likelihood == "normal" else stats.t.rvs(nu, size=mu.shape, random_state=rng) ** 2
+
+    def p_of(sel):
+        t_obs = z2[:, sel].sum(axis=1)
+        if zrep2 is None:
+            return float(np.mean(stats.chi2.sf(t_obs, int(np.sum(sel))))), t_obs
+        return float(np.mean(zrep2[:, sel].sum(axis=1) >= t_obs)), t_obs
+
+    allsel = np.ones(y.shape[0], bool)
+    p, t_obs = p_of(allsel)
+    pg = {}
+    if groups is not None:
+        groups = np.asarray(groups)
+        for g in np.unique(groups):
+            pg[g.item()] = p_of(groups == g)[0]
+    return p, pg, t_obs
+
+
+def standardized_residuals(y, mu, sigma):
+    r"""r_i = (y_i − μ̄_i) / σ̄_i, μ̄ the mean of ``mu`` (S, m) over draws, σ̄² the mean σ²."""
+    mu = np.atleast_2d(np.asarray(mu, np.float64))
+    s2 = np.broadcast_to(np.asarray(sigma, np.float64) ** 2, mu.shape).mean(axis=0)
+    return (np.asarray(y, np.float64) - mu.mean(axis=0)) / np.sqrt(s2)
+
+
+def pointwise_loglik(y, mu, sigma, *, likelihood="normal", nu=4.0):
+    """log p(y_i | θ_s), (S, m), of the normal or Student-t likelihood."""
+    sigma = np.broadcast_to(np.asarray(sigma, np.float64), np.shape(mu))
+    z = (np.asarray(y)[None, :] - mu) / sigma
+    if likelihood == "normal":
+        return -0.5 * z**2 - np.log(sigma) - 0.5 * np.log(2 * np.pi)
+    return stats.t.logpdf(z, nu) - np.log(sigma)
+
+
+def loo_checks(y, mu, sigma, loglik, n_chains=1):
+    r"""PSIS-LOO (:func:`arviz.loo`, pointwise) and the LOO-standardized residuals.
+
+    Returns a dict: ``elpd_loo``, ``p_loo``, ``pareto_k`` (m,), ``residual_loo`` (m,)
+    (module docstring).
+    """
+    import arviz as az
+
+    s, m = loglik.shape
+    c = n_chains if s % n_chains == 0 else 1
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        idata = az.from_dict(posterior={"_": np.zeros((c, s // c))}, log_likelihood={"obs": loglik.reshape(c, s // c, m)})
+        loo = az.loo(idata, pointwise=True)
+        lw, _ = az.psislw(-loglik.T.copy())  # (m, S), normalised
+    r_loo = _weighted_residuals(y, mu, sigma, np.exp(lw).T)
+    return {
+        "elpd_loo": float(loo.elpd_loo),
+        "p_loo": float(loo.p_loo),
+        "pareto_k": np.asarray(loo.pareto_k, np.float64).reshape(-1),
+        "residual_loo": r_loo,
+    }
+
+
+def _weighted_residuals(y, mu, sigma, w):
+    """(y − E_w μ) / √(E_w σ² + Var_w μ) per reading, w (S, m) normalised weights."""
+    e_mu = np.sum(w * mu, axis=0)
+    v_mu = np.maximum(np.sum(w * mu**2, axis=0) - e_mu**2, 0.0)
+    e_s2 = np.sum(w * np.broadcast_to(np.asarray(sigma) ** 2, mu.shape), axis=0)
+    return (np.asarray(y) - e_mu) / np.sqrt(e_s2 + v_mu)
+
+
+def find_outliers(y, mu, sigma, loglik, r_loo, threshold, *, max_outliers=None):
+    r"""Readings beyond ``threshold`` by a forward search that keeps one outlier from
+    masking or smearing onto others.
+
+    The reading with the largest |r^loo| beyond the threshold is flagged; the residuals
+    of the others are then recomputed leaving out the flagged readings as well
+    (PSIS weights ∝ 1 / Π_{o ∈ flagged ∪ {i}} p(y_o | θ_s)); repeated until no reading is
+    beyond the threshold (at most ``max_outliers``, default m / 4).
+
+    Returns
+    -------
+    flagged : list of reading indices, in the order found; r : (m,) the residuals of the
+    last pass (the flagged readings keep theirs at the time they were flagged)
+    """
+    import arviz as az
+
+    m = loglik.shape[1]
+    max_outliers = max(1, m // 4) if max_outliers is None else int(max_outliers)
+    r = np.asarray(r_loo, np.float64).copy()
+    flagged: list[int] = []
+    while len(flagged) < max_outliers:
+        free = np.setdiff1d(np.arange(m), flagged)
+        i = free[np.argmax(np.abs(r[free]))]
+        if abs(r[i]) <= threshold:
+            break
+        flagged.append(int(i))
+        free = free[free != i]
+        if free.size == 0:
+            break
+        base = loglik[:, flagged].sum(axis=1)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            lw, _ = az.psislw(-(base[None, :] + loglik[:, free].T))
+        r[free] = _weighted_residuals(y[free], mu[:, free], np.broadcast_to(sigma, mu.shape)[:, free], np.exp(lw).T)
+    return flagged, r
+
+
+def outlier_threshold(m: int, alpha: float = ALPHA_OUTLIER) -> float:
+    r"""z_α = Φ⁻¹(1 − α / (2 m)): the |residual| one of m N(0, 1) readings exceeds with probability ≤ α."""
+    return float(stats.norm.isf(alpha / (2 * max(int(m), 1))))
+
+
+def diagnose(r, g, mu_over_sigma, experiment, covariates, *, alpha: float = ALPHA_DIAGNOSIS):
+    r"""Which covariate the residuals follow (module docstring, "Diagnosis").
+
+    Parameters
+    ----------
+    r : (m,) standardized residuals; g : (m, n) sensitivities H_ij x̄_j / σ̄_i
+    mu_over_sigma : (m,) μ̄_i / σ̄_i; experiment : (m,) experiment index of each reading
+    covariates : list of (label, z (E,), joint or None) — per-experiment values
+
+    Returns
+    -------
+    list of dicts (label, joint, r, p, significant), strongest first.
+    """
+    r = np.asarray(r, np.float64)
+    m = r.size
+    basis = np.column_stack([g[:, np.any(g != 0, axis=0)], np.ones(m)])
+    q, sv, _ = np.linalg.svd(basis, full_matrices=False)
+    q = q[:, sv > 1e-10 * sv.max()]
+    dof = m - q.shape[1] - 1
+    if dof < 3:
+        return []
+    out = []
+    cands = []
+    for label, z, joint in covariates:
+        zi = np.asarray(z, np.float64)[experiment]
+        dz = zi - zi.mean()
+        if joint is not None:
+            cands.append((label, joint, g[:, joint] * dz))
+        else:
+            cands.append((label, None, dz))
+            cands.append((label, None, mu_over_sigma * dz))
+    k = len(cands)
+    for label, joint, u in cands:
+        u_perp = u - q @ (q.T @ u)
+        nu, nr = np.linalg.norm(u_perp), np.linalg.norm(r)
+        if nu < 1e-12 * max(np.linalg.norm(u), 1e-300) or nr == 0:
+            continue
+        c = float(np.clip(r @ u_perp / (nu * nr), -0.999999, 0.999999))
+        t = c * np.sqrt(dof / (1 - c * c))
+        p = float(2 * stats.t.sf(abs(t), dof))
+        out.append({"label": label, "joint": None if joint is None else int(joint) + 1, "r": c, "p": p, "significant": p < alpha / k})
+    # one entry per label (the stronger of a global covariate's two regressors)
+    best = {}
+    for d in sorted(out, key=lambda d: d["p"]):
+        best.setdefault(d["label"], d)
+    return sorted(best.values(), key=lambda d: d["p"])
+
+
+_COV_JIT = None
+
+
+def experiment_covariates(robot, q, wrench):
+    r"""Per-experiment covariates of the diagnosis: gravity torques τ_g(q) (E, n), load
+    torques Jᵀ w (E, n) and the load magnitude |f| (E,) (jitted, batch padded to a bucket)."""
+    global _COV_JIT
+    import jax
+    import jax.numpy as jnp
+
+    from stiffbayes._buckets import bucket
+    from stiffbayes.kinematics.chain import jacobian_base
+    from stiffbayes.mechanics.elastostatics import gravity_torques
+
+    if _COV_JIT is None:
+        _COV_JIT = jax.jit(lambda rb, qq, ww: (gravity_torques(rb, qq), jnp.einsum("eki,ek->ei", jacobian_base(rb, qq), ww)))
+    q = np.asarray(q, np.float64)
+    w = np.asarray(wrench, np.float64)
+    e = q.shape[0]
+    size = max(int(bucket(e)), e)
+    qp = np.concatenate([q, np.repeat(q[:1], size - e, axis=0)]) if size > e else q
+    wp = np.concatenate([w, np.zeros((size - e, 6))]) if size > e else w
+    tg, tl = _COV_JIT(robot, jnp.asarray(qp), jnp.asarray(wp))
+    return np.asarray(tg)[:e], np.asarray(tl)[:e], np.linalg.norm(w[:, :3], axis=1)
+
+
+def _covariate_list(n, tau_g, tau_l, load, n_exp):
+    covs = []
+    for j in range(n):
+        if tau_g is not None:
+            covs.append((f"gravity torque of joint {j + 1}", tau_g[:, j], j))
+            covs.append((f"|gravity torque| of joint {j + 1}", np.abs(tau_g[:, j]), j))
+        if tau_l is not None:
+            covs.append((f"load torque of joint {j + 1}", tau_l[:, j], j))
+            covs.append((f"|load torque| of joint {j + 1}", np.abs(tau_l[:, j]), j))
+    if load is not None:
+        covs.append(("load magnitude", load, None))
+    covs.append(("experiment index (drift)", np.arange(n_exp, dtype=np.float64), None))
+    return covs
+
+
+# -------------------------------------------------------------- draws -> arrays
+@functools.lru_cache(maxsize=None)
+def _exact_mean_fn():
+    import jax
+
+    from stiffbayes.inference.model import predict_mean
+
+    return jax.jit(jax.vmap(lambda d, lk, ls: predict_mean(d, lk, ls, forward="exact"), in_axes=(None, 0, 0)))
+
+
+def _draw_arrays(design, samples, cfg, seed=0):
+    """(mu (S, m), sigma (S, m), chains) of the real rows for the draws of ``samples``."""
+    rows = design.rows()
+    lk = np.asarray(samples["log_k"], np.float64)
+    c = lk.shape[0] if lk.ndim == 3 else 1
+    flat = {k: np.asarray(v, np.float64).reshape((-1,) + np.asarray(v).shape[(2 if lk.ndim == 3 else 1):])
+            for k, v in samples.items() if k in ("log_k", "sigma", "load_scale")}
+    s = flat["log_k"].shape[0]
+    if cfg.forward == "exact" and s > EXACT_DRAWS:
+        keep = np.sort(np.random.default_rng(seed).choice(s, EXACT_DRAWS, replace=False))
+        flat = {k: v[keep] for k, v in flat.items()}
+        s, c = EXACT_DRAWS, 1
+    if cfg.forward == "exact":
+        import jax.numpy as jnp
+
+        ls = flat.get("load_scale", np.ones((s, design.n_load_cases)))
+        mu = np.asarray(_exact_mean_fn()(design, jnp.asarray(flat["log_k"]), jnp.asarray(ls)))[:, rows]
+    else:
+        mu = np.exp(-flat["log_k"]) @ np.asarray(design.H)[rows].T
+        if "load_scale" in flat:
+            mu = mu * flat["load_scale"][:, np.asarray(design.load_case)[rows]]
+    sig = np.broadcast_to(np.asarray(design.sigma, np.float64)[rows], mu.shape).copy()
+    known = np.asarray(design.sigma_known)[rows]
+    if "sigma" in flat and not np.all(known):
+        slot = np.asarray(design.sigma_slot)[rows]
+        sig[:, ~known] = flat["sigma"][:, slot[~known]]
+    return mu, sig, c, flat
+
+
+# ----------------------------------------------------------------- the verdict
+def model_checks(design, samples, cfg, *, covariates=None, experiment_ids=None, seed=0) -> dict:
+    r"""All checks of one fit (module docstring), a JSON-ready dict.
+
+    Parameters
+    ----------
+    design : the fit's :class:`~stiffbayes.inference.model.Design`
+    samples : the fit's constrained draws (``log_k``, ``sigma``, ``load_scale``), (C, D, ...)
+    cfg : the fit's model options (``likelihood``, ``forward``, ``nu``)
+    covariates : dict with ``tau_g`` (E, n), ``tau_load`` (E, n), ``load`` (E,) per
+        experiment (:func:`experiment_covariates`), optional
+    experiment_ids : (E,) the experiment ids of the design's experiment indices
+
+    Returns
+    -------
+    dict with ``ppc_p``, ``ppc_p_per_sensor``, ``pareto_k_max``, ``n_pareto_k_bad``,
+    ``khat_experiments``, ``outliers`` (experiment ids), ``outlier_threshold``,
+    ``max_abs_residual``, ``elpd_loo``, ``p_loo``, ``diagnosis`` (str or None),
+    ``correlations`` (the strongest few), ``misfit``, ``reasons``, ``message``,
+    ``thresholds`` and ``readings`` (per reading: experiment id, sensor, component,
+    residual, residual_loo, pareto_k, load, gravity torques).
+    """
+    rows = design.rows()
+    m = rows.size
+    y = np.asarray(design.value, np.float64)[rows]
+    exp = np.asarray(design.experiment)[rows]
+    sens = np.asarray(design.sensor)[rows]
+    names = list(design.sensor_names)
+    n_exp = int(exp.max()) + 1 if m else 0
+    ids = np.arange(n_exp) if experiment_ids is None else np.asarray(experiment_ids)
+    mu, sig, chains, flat = _draw_arrays(design, samples, cfg, seed)
+    p, pg, _ = ppc_chi2(y, mu, sig, sens, likelihood=cfg.likelihood, nu=cfg.nu, seed=seed)
+    p_sensor = {names[int(k)]: v for k, v in pg.items()}
+    r = standardized_residuals(y, mu, sig)
+    ll = pointwise_loglik(y, mu, sig, likelihood=cfg.likelihood, nu=cfg.nu)
+    loo = loo_checks(y, mu, sig, ll, chains)
+    k = loo["pareto_k"]
+    thr = outlier_threshold(m)
+    out_rows, r_loo = find_outliers(y, mu, sig, ll, loo["residual_loo"], thr)
+    outliers = sorted({int(ids[exp[i]]) for i in out_rows})
+    bad_k = np.flatnonzero(k > KHAT_BAD)
+
+    cov = covariates or {}
+    tau_g, tau_l, load = cov.get("tau_g"), cov.get("tau_load"), cov.get("load")
+    xbar = np.exp(-flat["log_k"]).mean(axis=0)
+    s_bar = np.sqrt((sig**2).mean(axis=0))
+    g = np.asarray(design.H, np.float64)[rows] * xbar[None, :] / s_bar[:, None]
+    g[:, ~np.asarray(design.identified)] = 0.0
+    covs = _covariate_list(design.n_joints, tau_g, tau_l, load, n_exp)
+    # a few isolated outliers would drive any correlation: leave them out; many are a
+    # systematic misfit, which is what the diagnosis is for
+    keep = np.setdiff1d(np.arange(m), out_rows) if len(out_rows) <= max(2, m // 20) else np.arange(m)
+    corr = diagnose(r[keep], g[keep], (mu.mean(axis=0) / s_bar)[keep], exp[keep], covs)
+    sig_corr = [d for d in corr if d["significant"]]
+    diagnosis = None
+    if sig_corr:
+        d = sig_corr[0]
+        diagnosis = f"residuals {'grow' if d['r'] > 0 else 'fall'} with the {d['label']} (r = {d['r']:.2f})"
+
+    reasons = []
+    if p < ALPHA_PPC:
+        reasons.append(f"posterior predictive chi2 p = {p:.2g} < {ALPHA_PPC:g}")
+    n_s = max(len(p_sensor), 1)
+    for nm, ps in p_sensor.items():
+        if ps < ALPHA_SENSOR / n_s and len(p_sensor) > 1:
+            reasons.append(f"sensor {nm} p = {ps:.2g} < {ALPHA_SENSOR / n_s:.2g}")
+    if outliers:
+        reasons.append(f"outlier readings (|r_loo| > {thr:.2f}) in experiment(s) {', '.join(map(str, outliers))}")
+    if bad_k.size >= KHAT_COUNT:
+        reasons.append(f"{bad_k.size} readings with Pareto k > {KHAT_BAD}")
+    if diagnosis is not None:
+        reasons.append(diagnosis)
+    checks = {
+        "ppc_p": float(p),
+        "ppc_p_per_sensor": p_sensor,
+        "pareto_k_max": float(np.max(k)) if m else float("nan"),
+        "n_pareto_k_bad": int(bad_k.size),
+        "khat_experiments": sorted({int(ids[exp[i]]) for i in bad_k}),
+        "outliers": outliers,
+        "outlier_threshold": thr,
+        "max_abs_residual": float(np.max(np.abs(r_loo))) if m else 0.0,
+        "elpd_loo": loo["elpd_loo"],
+        "p_loo": loo["p_loo"],
+        "diagnosis": diagnosis,
+        "correlations": [dict(d) for d in corr[:5]],
+        "misfit": bool(reasons),
+        "reasons": reasons,
+        "thresholds": {"alpha_ppc": ALPHA_PPC, "alpha_sensor": ALPHA_SENSOR, "alpha_outlier": ALPHA_OUTLIER,
+                       "alpha_diagnosis": ALPHA_DIAGNOSIS, "khat_bad": KHAT_BAD, "khat_count": KHAT_COUNT},
+        "n_draws": int(mu.shape[0]),
+        "readings": {
+            "experiment": [int(ids[e]) for e in exp],
+            "experiment_index": [int(e) for e in exp],
+            "sensor": [names[int(s)] for s in sens],
+            "component": [int(c) for c in np.asarray(design.component)[rows]],
+            "residual": [float(v) for v in r],
+            "residual_loo": [float(v) for v in r_loo],
+            "pareto_k": [float(v) for v in k],
+            "load": None if load is None else [float(load[e]) for e in exp],
+            "gravity_torque": None if tau_g is None else [[float(v) for v in tau_g[e]] for e in exp],
+        },
+    }
+    checks["message"] = misfit_message(checks)
+    return checks
+
+
+def misfit_message(checks: dict) -> str | None:
+    """The one line the CLI prints when the model does not fit (None when it fits)."""
+    if not checks or not checks.get("misfit"):
+        return None
+    parts = [r for r in checks.get("reasons", []) if r != checks.get("diagnosis")]
+    where = checks.get("diagnosis")
+    msg = "the model does not fit the data: " + "; ".join(parts) if parts else "the model does not fit the data"
+    if where:
+        msg += ("; " if parts else ": ") + where
+    return msg
