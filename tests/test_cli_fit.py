@@ -34,7 +34,7 @@ def test_exact_linear_json_and_summary(table, capsys):
     code, stdout, _ = run(["fit", str(table), "--method", "exact-linear", "--out", str(out), "--seed", "1", "--json"], capsys)
     assert code == 0
     doc = json.loads(stdout)
-    assert list(doc) == ["method", "joints", "sigma", "diagnostics"]
+    assert list(doc) == ["method", "joints", "sigma", "diagnostics", "checks"]
     assert doc["method"] == "exact-linear" and len(doc["joints"]) == 6
     assert all(list(j) == JOINT_KEYS for j in doc["joints"])
     assert [j["joint"] for j in doc["joints"]] == [1, 2, 3, 4, 5, 6]

@@ -12,7 +12,16 @@ The JSON (both commands)::
 
     {"method": ..., "joints": [{"joint": 1, "median": ..., "mean": ..., "sd": ...,
       "ci_low": ..., "ci_high": ..., "rel_halfwidth": ..., "r_hat": ..., "ess_bulk": ...,
-      "identified": true}, ...], "sigma": {...}, "diagnostics": {...}}
+      "identified": true}, ...], "sigma": {...}, "diagnostics": {...},
+     "checks": {"ppc_p": ..., "ppc_p_per_sensor": {...}, "pareto_k_max": ...,
+      "outliers": [experiment ids], "misfit": false, "diagnosis": null, "message": null,
+      "readings": {...}, ...}}
+
+``checks`` are the model checks of :mod:`stiffbayes.inference.checks` (posterior
+predictive χ² p-value, PSIS-LOO Pareto k̂, outliers, a residual diagnosis and the
+``misfit`` verdict); the human output prints one ``MISFIT: ...`` line when the model
+does not fit. The classical methods are not checked: ``checks`` is null and
+``checks_skipped`` says why.
 
 Stiffness in Nm/rad, the interval at ``--prob`` (default 0.95); null where a number does
 not apply (r_hat and ess_bulk of the classical and iid methods' r_hat, values of a joint
@@ -222,6 +231,21 @@ def _print_table(doc: dict) -> None:
         typer.echo(f"divergences: {d['divergences']}")
     for w in d.get("warnings", []):
         typer.echo(f"warning: {w}", err=True)
+    _print_checks(doc)
+
+
+def _print_checks(doc: dict) -> None:
+    """One line on the model checks (issue 12); the misfit line names what the residuals point at."""
+    c = doc.get("checks")
+    if c is None:
+        if doc.get("checks_skipped"):
+            typer.echo(f"model checks: skipped ({doc['checks_skipped']})")
+        return
+    if c.get("misfit"):
+        typer.echo(f"MISFIT: {c.get('message')}")
+    else:
+        typer.echo(f"model checks: the model fits (chi2 p = {_fmt(c.get('ppc_p'), '.2g')}, max Pareto k = "
+                   f"{_fmt(c.get('pareto_k_max'), '.2f')}, no outliers)")
 
 
 def _doc_of(obj, prob: float) -> dict:
@@ -273,6 +297,8 @@ def fit_command(
 
         result = fit_classical(dataset, method)
         doc = classical_to_dict(result, p, dataset.meta.sensors)
+        doc["checks"] = None
+        doc["checks_skipped"] = f"method {method} is a classical estimate without a posterior predictive; fit a Bayesian method to check the model"
         if out_path is not None:
             ds = _classical_dataset(result, dataset.meta.sensors)
             _write_atomic(out_path, lambda tmp: ds.to_netcdf(tmp, engine="h5netcdf"))
