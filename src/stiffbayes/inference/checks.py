@@ -24,8 +24,10 @@ Standardized residuals
     Pareto-smoothed, :func:`arviz.psislw`): y_i is judged by a fit that did not see it,
     so one large outlier does not hide itself.
 PSIS-LOO
-    :func:`arviz.loo` (pointwise) on the pointwise log-likelihood: elpd_loo, p_loo, the
-    Pareto k̂ of every reading; k̂ > 0.7 marks readings the fit leans on too hard.
+    Pareto-smoothed importance sampling (:func:`arviz.psislw`, what :func:`arviz.loo`
+    runs) on the pointwise log-likelihood of at most :data:`LOO_DRAWS` evenly thinned
+    draws: elpd_loo, p_loo, the Pareto k̂ of every reading; k̂ > 0.7 marks readings the
+    fit leans on too hard.
 Outliers
     readings with |r^loo_i| > z_α, z_α = Φ⁻¹(1 − α / (2 m)) (Bonferroni over the m
     readings at family-wise α = :data:`ALPHA_OUTLIER`), named by their experiment id.
@@ -91,6 +93,8 @@ KHAT_BAD = 0.7
 KHAT_COUNT = 3
 #: at most this many draws enter the checks of an exact-forward fit (each costs a solve)
 EXACT_DRAWS = 256
+#: at most this many draws (evenly thinned) enter PSIS-LOO, the outlier search and k̂
+LOO_DRAWS = 1000
 
 
 # ------------------------------------------------------------------ the pieces
@@ -146,26 +150,32 @@ def pointwise_loglik(y, mu, sigma, *, likelihood="normal", nu=4.0):
     return stats.t.logpdf(z, nu) - np.log(sigma)
 
 
-def loo_checks(y, mu, sigma, loglik, n_chains=1):
-    r"""PSIS-LOO (:func:`arviz.loo`, pointwise) and the LOO-standardized residuals.
+def loo_checks(y, mu, sigma, loglik):
+    r"""PSIS-LOO on the pointwise log-likelihood and the LOO-standardized residuals.
+
+    One :func:`arviz.psislw` call on −log p(y_i | θ_s) gives the smoothed log weights
+    lw_{s,i} and the Pareto k̂_i; then, as :func:`arviz.loo` (pointwise) computes them,
+    elpd_loo = Σ_i log Σ_s exp(lw_{s,i} + ll_{s,i}) and p_loo = lppd − elpd_loo with
+    lppd = Σ_i log mean_s exp(ll_{s,i}). (The same numbers as ``arviz.loo`` with
+    r_eff = 1, at half its cost: its weights are not returned, and the residuals need them.)
 
     Returns a dict: ``elpd_loo``, ``p_loo``, ``pareto_k`` (m,), ``residual_loo`` (m,)
     (module docstring).
     """
     import arviz as az
+    from scipy.special import logsumexp
 
-    s, m = loglik.shape
-    c = n_chains if s % n_chains == 0 else 1
+    s = loglik.shape[0]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        idata = az.from_dict(posterior={"_": np.zeros((c, s // c))}, log_likelihood={"obs": loglik.reshape(c, s // c, m)})
-        loo = az.loo(idata, pointwise=True)
-        lw, _ = az.psislw(-loglik.T.copy())  # (m, S), normalised
+        lw, k = az.psislw(-loglik.T.copy())  # (m, S), normalised
+    elpd_i = logsumexp(lw + loglik.T, axis=1)
+    lppd_i = logsumexp(loglik, axis=0) - np.log(s)
     r_loo = _weighted_residuals(y, mu, sigma, np.exp(lw).T)
     return {
-        "elpd_loo": float(loo.elpd_loo),
-        "p_loo": float(loo.p_loo),
-        "pareto_k": np.asarray(loo.pareto_k, np.float64).reshape(-1),
+        "elpd_loo": float(np.sum(elpd_i)),
+        "p_loo": float(np.sum(lppd_i - elpd_i)),
+        "pareto_k": np.asarray(k, np.float64).reshape(-1),
         "residual_loo": r_loo,
     }
 
@@ -252,15 +262,19 @@ def diagnose(r, g, mu_over_sigma, experiment, covariates, *, alpha: float = ALPH
             cands.append((label, None, dz))
             cands.append((label, None, mu_over_sigma * dz))
     k = len(cands)
-    for label, joint, u in cands:
-        u_perp = u - q @ (q.T @ u)
-        nu, nr = np.linalg.norm(u_perp), np.linalg.norm(r)
-        if nu < 1e-12 * max(np.linalg.norm(u), 1e-300) or nr == 0:
-            continue
-        c = float(np.clip(r @ u_perp / (nu * nr), -0.999999, 0.999999))
-        t = c * np.sqrt(dof / (1 - c * c))
-        p = float(2 * stats.t.sf(abs(t), dof))
-        out.append({"label": label, "joint": None if joint is None else int(joint) + 1, "r": c, "p": p, "significant": p < alpha / k})
+    nr = np.linalg.norm(r)
+    if k == 0 or nr == 0:
+        return []
+    u = np.column_stack([c[2] for c in cands])
+    u_perp = u - q @ (q.T @ u)
+    nu = np.linalg.norm(u_perp, axis=0)
+    ok = nu > 1e-12 * np.maximum(np.linalg.norm(u, axis=0), 1e-300)
+    c = np.clip((r @ u_perp) / (np.where(ok, nu, 1.0) * nr), -0.999999, 0.999999)
+    p = 2 * stats.t.sf(np.abs(c) * np.sqrt(dof / (1 - c * c)), dof)
+    for (label, joint, _), ci, pi, oki in zip(cands, c, p, ok):
+        if oki:
+            out.append({"label": label, "joint": None if joint is None else int(joint) + 1, "r": float(ci), "p": float(pi),
+                        "significant": bool(pi < alpha / k)})
     # one entry per label (the stronger of a global covariate's two regressors)
     best = {}
     for d in sorted(out, key=lambda d: d["p"]):
@@ -378,15 +392,17 @@ def model_checks(design, samples, cfg, *, covariates=None, experiment_ids=None, 
     names = list(design.sensor_names)
     n_exp = int(exp.max()) + 1 if m else 0
     ids = np.arange(n_exp) if experiment_ids is None else np.asarray(experiment_ids)
-    mu, sig, chains, flat = _draw_arrays(design, samples, cfg, seed)
+    mu, sig, _, flat = _draw_arrays(design, samples, cfg, seed)
     p, pg, _ = ppc_chi2(y, mu, sig, sens, likelihood=cfg.likelihood, nu=cfg.nu, seed=seed)
     p_sensor = {names[int(k)]: v for k, v in pg.items()}
     r = standardized_residuals(y, mu, sig)
-    ll = pointwise_loglik(y, mu, sig, likelihood=cfg.likelihood, nu=cfg.nu)
-    loo = loo_checks(y, mu, sig, ll, chains)
+    thin = slice(None, None, max(1, -(-mu.shape[0] // LOO_DRAWS)))
+    mu_t, sig_t = mu[thin], sig[thin]
+    ll = pointwise_loglik(y, mu_t, sig_t, likelihood=cfg.likelihood, nu=cfg.nu)
+    loo = loo_checks(y, mu_t, sig_t, ll)
     k = loo["pareto_k"]
     thr = outlier_threshold(m)
-    out_rows, r_loo = find_outliers(y, mu, sig, ll, loo["residual_loo"], thr)
+    out_rows, r_loo = find_outliers(y, mu_t, sig_t, ll, loo["residual_loo"], thr)
     outliers = sorted({int(ids[exp[i]]) for i in out_rows})
     bad_k = np.flatnonzero(k > KHAT_BAD)
 
