@@ -38,7 +38,7 @@ from pathlib import Path
 
 __all__ = ["configure", "cache_root", "cache_dir", "cache_enabled", "cache_info", "clear_cache"]
 
-_lock = threading.Lock()
+_lock = threading.RLock()  # re-entered: cache_dir() imports stiffbayes.kinematics, whose __init__ configures
 _configured = False
 _warned = False
 #: compile time [s] above which an executable is written (JAX's default is 1 s; most of
