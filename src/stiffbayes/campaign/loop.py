@@ -222,6 +222,7 @@ class _Fitter:
         self.rig, self.prior, self.s = rig, prior, settings
         self.meta = Meta(robot=rig.robot, robot_ref=rig.robot_ref, sensors=dict(rig.sensors), loads={}, source=None)
         self.state = None
+        self.exp_ids: list[int] = []  # experiment id of each of the state's experiments, in its order
 
     def _dataset(self, frame):
         from stiffbayes.data.table import Dataset
@@ -235,12 +236,24 @@ class _Fitter:
         if len(frame_new) == 0 and self.state is None:
             return self.prior_draws(step), np.zeros(self.rig.robot.n_joints, bool)
         ds = self._dataset(frame_new)
+        self.exp_ids.extend(int(i) for i in ds.experiment_ids())
         seed = self.s.seed * 7919 + step
         if self.state is None:
             self.state = laplace_start(ds, prior=self.prior, num_draws=self.s.laplace_draws, seed=seed)
         else:
             self.state = laplace_update(self.state, ds, seed=seed)
         return self.state.log_k_draws(), np.asarray(self.state.design.identified)
+
+    def checks(self) -> dict | None:
+        """The model checks (:mod:`stiffbayes.inference.checks`) of the current Laplace state."""
+        from stiffbayes.inference.checks import experiment_covariates, model_checks
+
+        if self.state is None:
+            return None
+        q, w = self.state.raw[0], self.state.raw[1]
+        tau_g, tau_l, load = experiment_covariates(self.rig.robot, q, w)
+        return model_checks(self.state.design, self.state.samples(), self.state.cfg, seed=self.s.seed,
+                            covariates={"tau_g": tau_g, "tau_load": tau_l, "load": load}, experiment_ids=np.asarray(self.exp_ids))
 
     def prior_draws(self, step: int) -> np.ndarray:
         rng = np.random.default_rng(np.random.SeedSequence([self.s.seed, step, 0x9A1]))
@@ -252,7 +265,9 @@ class _Fitter:
 
         s = self.s
         if method == "laplace" and self.state is not None:
-            return self.state.posterior()
+            post = self.state.posterior()
+            post.checks = self.checks()
+            return post
         return fit(self._dataset(frame), method=method, prior=self.prior, num_chains=s.final_chains, num_samples=s.final_samples,
                    num_warmup=s.final_warmup, seed=s.seed, progress=False)
 
@@ -403,7 +418,7 @@ class _Session:
                 new = store.readings_table()[0]
                 draws, identified = fitter.update(new[new.experiment == idx], n_done)
                 h, med, lo, hi = relative_halfwidths(draws, s.prob)
-                store.record_fit(n_done, "laplace", _summary_dict(h, med, lo, hi, identified), n_experiments=n_done)
+                store.record_fit(n_done, "laplace", _summary_dict(h, med, lo, hi, identified), n_experiments=n_done, checks=fitter.checks())
                 hist_n.append(n_done), hist.append(h)
                 bar.update(1)
         except BaseException:
@@ -414,7 +429,8 @@ class _Session:
         reached = target_reached(hf, self.identifiable, s.target)
         blob = _netcdf_bytes(final)
         fs = final.summary(s.prob, warn=False)
-        store.record_fit(n_done, final.method, {c: fs[c].tolist() for c in fs.columns}, posterior=blob, n_experiments=n_done)
+        store.record_fit(n_done, final.method, {c: fs[c].tolist() for c in fs.columns}, posterior=blob, n_experiments=n_done,
+                         checks=final.checks)
         store.set_status("finished")
         return CampaignResult(
             posterior=final, n_experiments=n_done, history_n=np.asarray(hist_n, dtype=int),

@@ -39,6 +39,7 @@ from stiffbayes.campaign.store_schema import (
     APPLICATION_ID,
     CAMPAIGN_STATUSES,
     EXPERIMENT_STATUSES,
+    MIGRATIONS,
     SCHEMA_VERSION,
     WRENCH_COLUMNS,
     StoreError,
@@ -162,12 +163,28 @@ class CampaignStore:
                     con.execute(f"PRAGMA application_id={APPLICATION_ID}")
                     con.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
                 con.execute("COMMIT")
+            else:
+                self._migrate()
         except StoreError:
             raise
         except sqlite3.Error as exc:
             if con.in_transaction:
                 con.execute("ROLLBACK")
             raise self._error(exc, "opening the store") from None
+
+    def _migrate(self) -> None:
+        """Bring an older store to :data:`SCHEMA_VERSION` (:data:`MIGRATIONS`, one transaction)."""
+        con = self._con
+        if con.execute("PRAGMA user_version").fetchone()[0] >= SCHEMA_VERSION:
+            return
+        con.execute("BEGIN IMMEDIATE")
+        version = con.execute("PRAGMA user_version").fetchone()[0]  # another process may have done it
+        while version < SCHEMA_VERSION:
+            for stmt in MIGRATIONS.get(version, ()):
+                con.execute(stmt)
+            version += 1
+        con.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
+        con.execute("COMMIT")
 
     def _write(self, what: str, fn):
         """Run ``fn(con)`` in one IMMEDIATE transaction, committed before returning."""
@@ -475,12 +492,13 @@ class CampaignStore:
         return pd.DataFrame.from_records(recs, columns=["id", "experiment", "q", "load", "reason", "at"])
 
     # ---------------------------------------------------------------------- fits
-    def record_fit(self, step: int, method: str, summary, *, posterior=None, n_experiments: int | None = None) -> None:
-        """Store a fit: its summary (a DataFrame or JSON-able dict) and the posterior.
+    def record_fit(self, step: int, method: str, summary, *, posterior=None, n_experiments: int | None = None, checks=None) -> None:
+        """Store a fit: its summary (a DataFrame or JSON-able dict), the posterior and its checks.
 
         ``posterior`` is netCDF bytes (embedded), a path to a ``.nc`` file (the path
-        is stored, not the bytes), or None. A second fit with the same (step, method)
-        replaces the first.
+        is stored, not the bytes), or None. ``checks``: the fit's model checks (a
+        JSON-able dict, :mod:`stiffbayes.inference.checks`) or None. A second fit with
+        the same (step, method) replaces the first.
         """
         if isinstance(summary, pd.DataFrame):
             summary = json.loads(summary.to_json(orient="split"))
@@ -493,17 +511,18 @@ class CampaignStore:
 
         def fn(con):
             con.execute(
-                "INSERT OR REPLACE INTO fit (step, method, summary, posterior, posterior_path, n_experiments, created) VALUES (?, ?, ?, ?, ?, ?, ?)",
-                (int(step), str(method), sj, blob, path, n_experiments, _now()),
+                "INSERT OR REPLACE INTO fit (step, method, summary, posterior, posterior_path, n_experiments, created, checks) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                (int(step), str(method), sj, blob, path, n_experiments, _now(), None if checks is None else _dumps(checks)),
             )
 
         self._write(f"recording fit {step}", fn)
 
     def fits(self) -> list[dict]:
-        """All fits (step, method, summary, posterior bytes or None, posterior_path, n_experiments, created)."""
-        rows = self._read("SELECT step, method, summary, posterior, posterior_path, n_experiments, created FROM fit ORDER BY step, created")
+        """All fits (step, method, summary, posterior bytes or None, posterior_path, n_experiments, created, checks or None)."""
+        rows = self._read("SELECT step, method, summary, posterior, posterior_path, n_experiments, created, checks FROM fit ORDER BY step, created")
         return [
-            {"step": r[0], "method": r[1], "summary": json.loads(r[2]), "posterior": None if r[3] is None else bytes(r[3]), "posterior_path": r[4], "n_experiments": r[5], "created": r[6]}
+            {"step": r[0], "method": r[1], "summary": json.loads(r[2]), "posterior": None if r[3] is None else bytes(r[3]), "posterior_path": r[4],
+             "n_experiments": r[5], "created": r[6], "checks": None if r[7] is None else json.loads(r[7])}
             for r in rows
         ]
 

@@ -22,7 +22,12 @@ Tables
 ``refusal``    every motion the safety layer refused: experiment (or NULL), q, load,
                reason, at.
 ``fit``        step, method, summary (JSON), posterior (netCDF bytes or NULL),
-               posterior_path (or NULL), created.
+               posterior_path (or NULL), created, checks (JSON of the fit's model
+               checks, :mod:`stiffbayes.inference.checks`, or NULL; since version 2).
+
+Versions: 1 (the first), 2 (``fit.checks``). Opening a store of an older version
+applies the statements of :data:`MIGRATIONS` in one transaction (nullable columns
+only: an old store's rows stay as they were).
 
 Values are stored as JSON text (arrays as lists, non-finite floats as null, paths as
 text); q and wrench vectors must be finite, loads and sensors are stored as their
@@ -47,6 +52,7 @@ from stiffbayes.errors import DataError
 __all__ = [
     "StoreError",
     "SCHEMA_VERSION",
+    "MIGRATIONS",
     "APPLICATION_ID",
     "EXPERIMENT_STATUSES",
     "CAMPAIGN_STATUSES",
@@ -54,7 +60,9 @@ __all__ = [
 ]
 
 #: schema version written to ``PRAGMA user_version``
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+#: version -> the statements that bring a store of that version to the next one
+MIGRATIONS = {1: ("ALTER TABLE fit ADD COLUMN checks TEXT",)}
 #: ``PRAGMA application_id`` of a stiffbayes store ("SBST")
 APPLICATION_ID = 0x53425354
 EXPERIMENT_STATUSES = ("planned", "measured", "failed", "refused")
@@ -117,6 +125,7 @@ CREATE TABLE fit (
     posterior_path TEXT,
     n_experiments INTEGER,
     created TEXT NOT NULL,
+    checks TEXT,
     PRIMARY KEY (step, method)
 );
 """

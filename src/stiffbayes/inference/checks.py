@@ -46,8 +46,11 @@ Diagnosis
     (r = 0.71)").
 Verdict
     ``misfit`` = overall p < :data:`ALPHA_PPC`, or a sensor's p < :data:`ALPHA_SENSOR`
-    / S (Bonferroni over S sensors), or an outlier, or at least :data:`KHAT_COUNT`
-    readings with k̂ > :data:`KHAT_BAD`, or a significant diagnosis. Each part is a
+    / S (Bonferroni over S sensors), or an outlier, or a significant diagnosis (the
+    readings with k̂ > :data:`KHAT_BAD` are reported, and named in the message, but do
+    not decide: :data:`KHAT_IN_VERDICT`);
+    no verdict (``checkable`` False, ``misfit`` False, a ``note``) when the m readings
+    exceed the p parameters by fewer than :data:`MIN_DOF`. Each part is a
     test at about 1 % or less; the posterior predictive p-value is conservative (θ is
     fitted to y), so together they stay under the 5 % false-alarm budget. Calibrated by
     simulation (``experiments/model_checks_calibration.py``, numbers in its JSON).
@@ -77,6 +80,7 @@ __all__ = [
     "ALPHA_DIAGNOSIS",
     "KHAT_BAD",
     "KHAT_COUNT",
+    "MIN_DOF",
 ]
 
 #: overall posterior predictive p-value below this is a misfit
@@ -89,8 +93,17 @@ ALPHA_OUTLIER = 0.01
 ALPHA_DIAGNOSIS = 0.01
 #: Pareto k̂ above this marks a reading the fit leans on too hard
 KHAT_BAD = 0.7
-#: this many readings with k̂ > KHAT_BAD make a misfit
+#: whether readings with k̂ > KHAT_BAD enter the verdict (at least KHAT_COUNT of them and
+#: KHAT_FRACTION of the readings). Off: k̂ measures a reading's influence, which is high
+#: for well-specified data too when the readings are few or some are much more precise
+#: than the rest (a dial gauge beside a tracker), and in the calibration it never
+#: decided a verdict that the other parts had not (module docstring). Reported always.
+KHAT_IN_VERDICT = False
 KHAT_COUNT = 3
+KHAT_FRACTION = 0.05
+#: no verdict unless the readings exceed the parameters by this many (a fit through
+#: nearly every reading has influential readings and wild LOO residuals by construction)
+MIN_DOF = 10
 #: at most this many draws enter the checks of an exact-forward fit (each costs a solve)
 EXACT_DRAWS = 256
 #: at most this many draws (evenly thinned) enter PSIS-LOO, the outlier search and k̂
@@ -432,14 +445,21 @@ def model_checks(design, samples, cfg, *, covariates=None, experiment_ids=None, 
             reasons.append(f"sensor {nm} p = {ps:.2g} < {ALPHA_SENSOR / n_s:.2g}")
     if outliers:
         reasons.append(f"outlier readings (|r_loo| > {thr:.2f}) in experiment(s) {', '.join(map(str, outliers))}")
-    if bad_k.size >= KHAT_COUNT:
+    if KHAT_IN_VERDICT and bad_k.size >= max(KHAT_COUNT, int(np.ceil(KHAT_FRACTION * m))):
         reasons.append(f"{bad_k.size} readings with Pareto k > {KHAT_BAD}")
     if diagnosis is not None:
         reasons.append(diagnosis)
+    n_par = int(np.sum(np.asarray(design.identified))) + len(design.infer_names) + (design.n_load_cases_real if "load_scale" in flat else 0)
+    checkable = m - n_par >= MIN_DOF
+    note = None
+    if not checkable:
+        note = (f"{m} readings for {n_par} parameters: too few beyond the parameters (< {MIN_DOF}) to check the model; "
+                "no verdict")
+        reasons = []
     checks = {
         "ppc_p": float(p),
         "ppc_p_per_sensor": p_sensor,
-        "pareto_k_max": float(np.max(k)) if m else float("nan"),
+        "pareto_k_max": float(np.nanmax(k)) if m and np.any(np.isfinite(k)) else float("nan"),
         "n_pareto_k_bad": int(bad_k.size),
         "khat_experiments": sorted({int(ids[exp[i]]) for i in bad_k}),
         "outliers": outliers,
@@ -451,8 +471,13 @@ def model_checks(design, samples, cfg, *, covariates=None, experiment_ids=None, 
         "correlations": [dict(d) for d in corr[:5]],
         "misfit": bool(reasons),
         "reasons": reasons,
+        "checkable": bool(checkable),
+        "note": note,
+        "n_readings": int(m),
+        "n_parameters": n_par,
         "thresholds": {"alpha_ppc": ALPHA_PPC, "alpha_sensor": ALPHA_SENSOR, "alpha_outlier": ALPHA_OUTLIER,
-                       "alpha_diagnosis": ALPHA_DIAGNOSIS, "khat_bad": KHAT_BAD, "khat_count": KHAT_COUNT},
+                       "alpha_diagnosis": ALPHA_DIAGNOSIS, "khat_bad": KHAT_BAD, "khat_in_verdict": KHAT_IN_VERDICT,
+                       "min_dof": MIN_DOF},
         "n_draws": int(mu.shape[0]),
         "readings": {
             "experiment": [int(ids[e]) for e in exp],
@@ -479,4 +504,8 @@ def misfit_message(checks: dict) -> str | None:
     msg = "the model does not fit the data: " + "; ".join(parts) if parts else "the model does not fit the data"
     if where:
         msg += ("; " if parts else ": ") + where
+    kx = checks.get("khat_experiments") or []
+    if kx and not KHAT_IN_VERDICT:
+        more = f", +{len(kx) - 5} more" if len(kx) > 5 else ""
+        msg += f"; Pareto k > {KHAT_BAD} (the fit leans on) experiment(s) {', '.join(map(str, kx[:5]))}{more}"
     return msg
