@@ -21,7 +21,8 @@ from stiffbayes.campaign.rig import rig_from_dict
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 SECTIONS = ("Stiffness per joint", "Posterior of each joint", "Interval half-width against the number of experiments",
-            "Chosen poses and loads", "Dexterity map with the measured poses", "Diagnostics", "Measurement table")
+            "Chosen poses and loads", "Dexterity map with the measured poses", "Diagnostics", "Does the model fit the data?",
+            "Measurement table")
 
 
 @pytest.fixture(scope="module")
@@ -50,7 +51,7 @@ def test_report_is_self_contained_and_complete(campaign, tmp_path):
         assert s in text, s
     assert not re.search(r"""(src|href)\s*=\s*["']?(https?:|//|file:)""", text)  # nothing outside the file
     imgs = re.findall(r"data:image/png;base64,([A-Za-z0-9+/=]+)", text)
-    assert len(imgs) == 4
+    assert len(imgs) == 5  # posteriors, history, poses, dexterity, residuals
     assert all(base64.b64decode(b)[:8] == b"\x89PNG\r\n\x1a\n" for b in imgs)
     summ = res.summary()
     for r in summ.itertuples():

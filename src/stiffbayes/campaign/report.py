@@ -15,7 +15,11 @@ or its netCDF file) and optionally the campaign store it came from:
    joints 2 and 3 with the others at the thesis's values) with the poses' (q2, q3)
    on it, each coloured by its own k_F⁻¹;
 6. diagnostics (r_hat, ESS, divergences, warnings) and the refused motions;
-7. the measurement table (DESIGN §7).
+7. "Does the model fit the data?": the fit's model checks
+   (:mod:`stiffbayes.inference.checks`: verdict, χ² p-values, Pareto k̂, outliers,
+   diagnosis) and the standardized residuals against experiment index, load magnitude
+   and each joint's gravity torque;
+8. the measurement table (DESIGN §7).
 
 Everything is embedded (``data:image/png;base64``); the file needs no network and no
 other file. A store alone can be given: the newest stored posterior is used (or a
@@ -232,6 +236,75 @@ def _fig_dexterity(robot, q) -> str | None:
 
 
 # ----------------------------------------------------------------- html bits
+def _fig_residuals(checks: dict) -> str | None:
+    """LOO-standardized residuals against experiment index, load magnitude and each joint's gravity torque."""
+    rd = checks.get("readings") or {}
+    r = np.asarray(rd.get("residual_loo") or rd.get("residual") or [], dtype=np.float64)
+    if r.size == 0:
+        return None
+    out = np.isin(np.asarray(rd["experiment"]), checks.get("outliers") or [])
+    panels = [("experiment index", np.asarray(rd["experiment_index"], dtype=np.float64))]
+    if rd.get("load") is not None:
+        panels.append(("load magnitude |f| [N]", np.asarray(rd["load"], dtype=np.float64)))
+    if rd.get("gravity_torque") is not None:
+        tg = np.asarray(rd["gravity_torque"], dtype=np.float64)
+        panels += [(f"gravity torque of joint {j + 1} [Nm]", tg[:, j]) for j in range(tg.shape[1])]
+    cols = min(4, len(panels))
+    rows = int(np.ceil(len(panels) / cols))
+    fig = _figure(3.3 * cols, 2.4 * rows)
+    axes = fig.subplots(rows, cols, squeeze=False).ravel()
+    thr = checks.get("outlier_threshold")
+    for ax, (label, x) in zip(axes, panels):
+        ax.scatter(x[~out], r[~out], s=9, color="C0")
+        if np.any(out):
+            ax.scatter(x[out], r[out], s=16, color="C3", label="outlier experiment")
+        ax.axhline(0.0, color="0.5", lw=0.8)
+        for sgn in (-2, 2):
+            ax.axhline(sgn, color="0.7", lw=0.6, ls=":")
+        if thr:
+            for sgn in (-thr, thr):
+                ax.axhline(sgn, color="C3", lw=0.6, ls="--")
+        ax.set_xlabel(label, fontsize=8)
+        ax.set_ylabel("LOO std. residual", fontsize=8)
+        ax.tick_params(labelsize=7)
+    for ax in axes[len(panels):]:
+        ax.set_visible(False)
+    return _png(fig)
+
+
+def _checks_section(post) -> list[str]:
+    """The report section "Does the model fit the data?" (issue 12)."""
+    c = post.checks
+    parts = ["<h2>Does the model fit the data?</h2>"]
+    if not c:
+        parts.append("<p>This posterior carries no model checks (it was written before stiffbayes computed them).</p>")
+        return parts
+    if not c.get("checkable", True):
+        verdict = f'<p>No verdict: {_e(c.get("note"))}.</p>'
+    elif c.get("misfit"):
+        verdict = f'<p class="warn"><b>No.</b> {_e(c.get("message"))}.</p>'
+    else:
+        verdict = "<p class=\"ok\"><b>Yes</b>: no check finds a misfit at its false-alarm level.</p>"
+    parts.append(verdict)
+    per = c.get("ppc_p_per_sensor") or {}
+    rows = [("", ["posterior predictive χ² p-value (all readings)", _num(c.get("ppc_p"), "{:.3g}")])]
+    rows += [("", [f"… sensor {_e(k)}", _num(v, "{:.3g}")]) for k, v in per.items()]
+    rows += [("", ["largest Pareto k̂ (PSIS-LOO)", _num(c.get("pareto_k_max"), "{:.2f}")]),
+             ("", ["experiments with k̂ > 0.7", _e(", ".join(map(str, c.get("khat_experiments") or [])) or "none")]),
+             ("no" if c.get("outliers") else "", ["outlier experiments (|LOO residual| > %s)" % _num(c.get("outlier_threshold"), "{:.2f}"),
+                                                   _e(", ".join(map(str, c.get("outliers") or [])) or "none")]),
+             ("", ["residuals follow", _e(c.get("diagnosis") or "nothing significant")]),
+             ("", ["elpd_loo / p_loo", f"{_num(c.get('elpd_loo'), '{:.1f}')} / {_num(c.get('p_loo'), '{:.1f}')}"])]
+    parts.append(_table(["check", "value"], rows, left=(0, 1)))
+    fig = _fig_residuals(c)
+    if fig is not None:
+        parts.append(_img(fig, "standardized residuals"))
+    parts.append('<p class="meta">Leave-one-out standardized residual of every reading, (y − E<sub>loo</sub>[μ]) / √(E<sub>loo</sub>[σ²] + '
+                 "Var<sub>loo</sub>[μ]) (PSIS weights), against the experiment index (drift), the load magnitude and each joint's gravity torque; dotted ±2, dashed the outlier threshold (Bonferroni "
+                 "over the readings at 1 %), red the outlier experiments. A trend says where the linear-spring model is wrong.</p>")
+    return parts
+
+
 def _e(x) -> str:
     return html.escape(str(x))
 
@@ -368,7 +441,10 @@ def report_html(source, *, store=None, prob: float = 0.95, title: str | None = N
         parts.append("<h3>Motions refused by the safety layer</h3>")
         parts.append(_table(["experiment", "reason"], [("no", [_e(r.experiment), _e(r.reason)]) for r in refusals.itertuples(index=False)], left=(1,)))
 
-    # 6. data
+    # 6. model checks
+    parts += _checks_section(post)
+
+    # 7. data
     if frame is None:
         frame = _frame_from_posterior(post)
     if frame is not None and len(frame):
