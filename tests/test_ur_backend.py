@@ -17,7 +17,8 @@ import pytest
 
 import stiffbayes
 from stiffbayes import ConfigurationError, HardwareError, SafetyError
-from stiffbayes.hardware.ur import URRobot, matrix_to_ur_pose, movej_duration, ur_pose_to_matrix
+from stiffbayes.hardware.ur import URRobot
+from stiffbayes.hardware.ur_pose import matrix_to_ur_pose, movej_duration, ur_pose_to_matrix
 from stiffbayes.mechanics.loads import HangingMass
 from stiffbayes.testing.fake_ur import HOME_Q, FakeURController
 

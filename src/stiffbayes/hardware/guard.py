@@ -97,7 +97,7 @@ class GuardedRobot:
         self._call(what, self.backend.actual_q)
         bits = int(self._status().get("safety_status_bits", 0) or 0)
         if bits & _STOP_MASK:
-            from stiffbayes.hardware.ur import describe_safety_bits
+            from stiffbayes.hardware.ur_link import describe_safety_bits
 
             err = SafetyStopped(f"UR controller {self.host}: {describe_safety_bits(bits)} during {what} "
                                 f"(safety_status_bits 0x{bits:x}); clear it on the teach pendant")

@@ -22,7 +22,7 @@ byte order, ``size`` counting the 3-byte header. Commands (ASCII letters):
 Field types (RTDE guide): BOOL, UINT8, UINT32, UINT64, INT32, DOUBLE, VECTOR3D,
 VECTOR6D, VECTOR6INT32, VECTOR6UINT32. This module also holds the field-name ->
 type tables the fake controller serves and a small blocking client
-(:class:`RTDEClient`) used by tests and by :mod:`stiffbayes.hardware.ur` to probe a
+(:class:`RTDEClient`) used by tests and by :mod:`stiffbayes.hardware.ur_link` to probe a
 controller with a time-out before handing it to ur_rtde (whose constructors block
 without one, holding the GIL).
 """

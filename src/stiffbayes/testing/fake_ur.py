@@ -258,7 +258,7 @@ def make_plant(spec=None, kwargs=None):
 
 # ---------------------------------------------------------------------- motions
 def _rotvec(r: np.ndarray) -> np.ndarray:
-    from stiffbayes.hardware.ur import matrix_to_ur_pose
+    from stiffbayes.hardware.ur_pose import matrix_to_ur_pose
 
     t = np.eye(4)
     t[:3, :3] = r
@@ -582,7 +582,7 @@ class _Controller:
                 self.log.write("plant_error", error=repr(exc), traceback=traceback.format_exc())
                 self.plant_error_logged = True
             return
-        from stiffbayes.hardware.ur import matrix_to_ur_pose
+        from stiffbayes.hardware.ur_pose import matrix_to_ur_pose
 
         vec = matrix_to_ur_pose(pose)
         if self._prev_pose is not None and self.motion is not None and self.now > self.plant_t:
@@ -1688,7 +1688,7 @@ class FakeURController:
 
     def tcp_pose(self) -> np.ndarray:
         """The TCP pose the controller streams now (the plant's, base frame), as a 4x4 transform."""
-        from stiffbayes.hardware.ur import ur_pose_to_matrix
+        from stiffbayes.hardware.ur_pose import ur_pose_to_matrix
 
         return ur_pose_to_matrix(self.state()["tcp_pose"])
 
