@@ -3,8 +3,9 @@
 Every reading goes to the store *before anything else happens* (the robot does not
 move again until :meth:`CampaignStore.record_reading` has returned): each write is
 one transaction, committed before the method returns, on a database in WAL mode
-with ``synchronous=FULL``, so a campaign killed at any point (SIGKILL, power loss)
-loses no reading it has recorded and resumes from the file.
+with ``synchronous=FULL`` (:class:`stiffbayes.campaign.store_db.StoreConnection`, the
+connection under :class:`CampaignStore`), so a campaign killed at any point (SIGKILL,
+power loss) loses no reading it has recorded and resumes from the file.
 
 The file's tables and the encoding of values into them are
 :mod:`stiffbayes.campaign.store_schema`.
@@ -33,14 +34,11 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from stiffbayes.campaign.store_db import StoreConnection
 from stiffbayes.campaign.store_lock import session_lock
 from stiffbayes.campaign.store_schema import (
-    _SCHEMA,
-    APPLICATION_ID,
     CAMPAIGN_STATUSES,
     EXPERIMENT_STATUSES,
-    MIGRATIONS,
-    SCHEMA_VERSION,
     WRENCH_COLUMNS,
     StoreError,
     _dumps,
@@ -87,7 +85,7 @@ class ResumeState:
     config: dict
 
 
-class CampaignStore:
+class CampaignStore(StoreConnection):
     """A campaign's SQLite store (WAL, ``synchronous=FULL``, one transaction per write).
 
     Parameters
@@ -108,115 +106,6 @@ class CampaignStore:
     >>> store.record_reading(i, "tracker", unloaded, loaded, sigma=2e-5)  # doctest: +SKIP
     >>> store.mark_experiment(i, "measured")                       # doctest: +SKIP
     """
-
-    def __init__(self, path, *, timeout: float = 10.0, create: bool = True):
-        self.path = Path(path)
-        self._where = str(self.path)
-        exists = self.path.exists()
-        if not exists and not create:
-            raise StoreError(f"{self._where}: store file not found")
-        if exists and self.path.is_dir():
-            raise StoreError(f"{self._where}: is a directory, not a store file")
-        try:
-            self._con = sqlite3.connect(str(self.path), timeout=float(timeout), isolation_level=None)
-        except sqlite3.Error as exc:
-            raise StoreError(f"{self._where}: cannot open store ({exc})") from None
-        try:
-            self._setup(fresh=not exists or self.path.stat().st_size == 0)
-        except BaseException:
-            self._con.close()
-            raise
-
-    # ------------------------------------------------------------------ plumbing
-    def _error(self, exc: sqlite3.Error, what: str) -> StoreError:
-        msg = str(exc)
-        if "locked" in msg or "busy" in msg:
-            return StoreError(f"{self._where}: store is locked by another process ({what})")
-        if "not a database" in msg or "malformed" in msg:
-            return StoreError(f"{self._where}: not a stiffbayes store or corrupted ({msg})")
-        return StoreError(f"{self._where}: {what} failed ({msg})")
-
-    def _setup(self, fresh: bool) -> None:
-        con = self._con
-        try:
-            if not fresh:
-                app_id = con.execute("PRAGMA application_id").fetchone()[0]
-                version = con.execute("PRAGMA user_version").fetchone()[0]
-                if app_id == 0 and version == 0 and not con.execute("SELECT COUNT(*) FROM sqlite_master").fetchone()[0]:
-                    fresh = True  # an empty database (e.g. killed before the schema was committed)
-                elif app_id != APPLICATION_ID:
-                    raise StoreError(f"{self._where}: not a stiffbayes campaign store (an SQLite file of another application)")
-                if version > SCHEMA_VERSION:
-                    raise StoreError(
-                        f"{self._where}: store schema version {version} is newer than this stiffbayes supports ({SCHEMA_VERSION}); upgrade stiffbayes"
-                    )
-            mode = con.execute("PRAGMA journal_mode=WAL").fetchone()[0]
-            if str(mode).lower() != "wal":
-                raise StoreError(f"{self._where}: cannot switch the store to WAL mode (got {mode!r})")
-            con.execute("PRAGMA synchronous=FULL")
-            con.execute("PRAGMA foreign_keys=ON")
-            if fresh:
-                con.execute("BEGIN IMMEDIATE")
-                if not con.execute("SELECT COUNT(*) FROM sqlite_master").fetchone()[0]:  # nobody else made it meanwhile
-                    for stmt in filter(None, (s.strip() for s in _SCHEMA.split(";"))):
-                        con.execute(stmt)
-                    con.execute(f"PRAGMA application_id={APPLICATION_ID}")
-                    con.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
-                con.execute("COMMIT")
-            else:
-                self._migrate()
-        except StoreError:
-            raise
-        except sqlite3.Error as exc:
-            if con.in_transaction:
-                con.execute("ROLLBACK")
-            raise self._error(exc, "opening the store") from None
-
-    def _migrate(self) -> None:
-        """Bring an older store to :data:`SCHEMA_VERSION` (:data:`MIGRATIONS`, one transaction)."""
-        con = self._con
-        if con.execute("PRAGMA user_version").fetchone()[0] >= SCHEMA_VERSION:
-            return
-        con.execute("BEGIN IMMEDIATE")
-        version = con.execute("PRAGMA user_version").fetchone()[0]  # another process may have done it
-        while version < SCHEMA_VERSION:
-            for stmt in MIGRATIONS.get(version, ()):
-                con.execute(stmt)
-            version += 1
-        con.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
-        con.execute("COMMIT")
-
-    def _write(self, what: str, fn):
-        """Run ``fn(con)`` in one IMMEDIATE transaction, committed before returning."""
-        con = self._con
-        try:
-            con.execute("BEGIN IMMEDIATE")
-        except sqlite3.Error as exc:
-            raise self._error(exc, what) from None
-        try:
-            result = fn(con)
-            con.execute("COMMIT")
-        except StoreError:
-            con.execute("ROLLBACK")
-            raise
-        except sqlite3.IntegrityError as exc:
-            con.execute("ROLLBACK")
-            raise StoreError(f"{self._where}: {what} refused by the store ({exc})") from None
-        except sqlite3.Error as exc:
-            if con.in_transaction:
-                con.execute("ROLLBACK")
-            raise self._error(exc, what) from None
-        return result
-
-    def _read(self, sql: str, params=(), what: str = "reading the store"):
-        try:
-            return self._con.execute(sql, params).fetchall()
-        except sqlite3.Error as exc:
-            raise self._error(exc, what) from None
-
-    def close(self) -> None:
-        """Close the connection (everything is already committed)."""
-        self._con.close()
 
     def session(self):
         """:func:`session_lock` of this store (a context manager), for a run or a resume."""
