@@ -195,7 +195,7 @@ def test_async_movej_follows_the_trapezoid(fake, control):
         while time.monotonic() < end:
             p = c.receive()
             pkts.append(p)
-            if p["actual_q"] == tuple(target) and len(pkts) > 5:
+            if p["actual_q"] == tuple(target) and len(pkts) > 5 and not p["output_int_register_2"] & 0x8000:
                 break
     start = [r for r in fake.read_log() if r["kind"] == "motion" and r["event"] == "start"][-1]
     assert start["duration"] == pytest.approx(total, abs=1e-12)
@@ -210,6 +210,9 @@ def test_async_movej_follows_the_trapezoid(fake, control):
     assert max(max(abs(x) for x in p["actual_qd"]) for p in moving) == pytest.approx(v, abs=1e-12)
     assert pkts[-1]["actual_q"] == tuple(target)
     assert not pkts[-1]["output_int_register_2"] & 0x8000
+    # "finished" once the plant (its own process) has answered for the target: a few cycles late at most
+    arrived = next(p["timestamp"] for p in pkts if p["actual_q"] == tuple(target))
+    assert t0 + total - 1.5 / HZ <= arrived <= pkts[-1]["timestamp"] <= arrived + 0.25
     assert wait_for(control.isSteady, timeout=2.0)
 
 
@@ -342,3 +345,89 @@ def test_plant_is_plugged_through_its_spec(fake, ur5):
         assert c.start()
         assert c.receive()["actual_TCP_force"] == (0.0, 0.0, -10.0, 0.0, 0.0, 0.0)
     fake.plant_call("set_wrench", WRENCH)
+
+
+# ------------------------------------------------------------------- timing
+LATENCY = 0.4  # s each pose of the slow plant takes, busy on the CPU
+
+
+@pytest.fixture(scope="module")
+def slow_fake(tmp_path_factory):
+    """A fake whose plant takes LATENCY s a pose (far above ur_rtde's 0.25 s stale limit)."""
+    log = tmp_path_factory.mktemp("fake_ur_slow") / "commands.jsonl"
+    with FakeURController(log_path=log, control_hz=HZ, plant_kwargs={"latency_s": LATENCY}) as f:
+        yield f
+
+
+def test_a_slow_plant_never_holds_the_stream_nor_the_dashboard(slow_fake):
+    import dashboard_client
+
+    bare = stiffbayes.load_robot("ur5")
+    target = [0.6, -1.5707963267948966, 1.5707963267948966, -1.5707963267948966, -1.5707963267948966, 0.0]
+    control = rtde_control.RTDEControlInterface(slow_fake.host, HZ)
+    db = dashboard_client.DashboardClient(slow_fake.host)
+    db.connect()
+    try:
+        with rp.RTDEClient(slow_fake.host, timeout=2.0) as c:
+            assert c.negotiate(2)
+            c.setup_outputs(["timestamp", "actual_q", "actual_TCP_pose", "output_int_register_2"], HZ)
+            assert c.start()
+            assert control.moveJ(target, 1.0, 2.0, True)
+            pkts, arrival = [], []
+            t_wall = time.monotonic()
+            while time.monotonic() - t_wall < 2.5:
+                pkts.append((time.monotonic(), c.receive()))
+                if len(pkts) % 40 == 0:  # the dashboard answers while the plant computes
+                    t = time.monotonic()
+                    assert db.robotmode() == "Robotmode: RUNNING"
+                    arrival.append(time.monotonic() - t)
+        wall = np.array([w for w, _ in pkts])
+        ts = np.array([p["timestamp"] for _, p in pkts])
+        # one package per control cycle all along (an overloaded machine may skip a few), never a stall
+        assert np.diff(wall).max() < 0.1 and np.all(np.diff(ts) > 0)
+        assert len(pkts) >= 0.8 * (wall[-1] - wall[0]) * HZ
+        assert max(arrival) < 0.1
+        # the stream carries the latest pose the plant has answered: it lags the joints ...
+        moving = [p for _, p in pkts if p["output_int_register_2"] & 0x8000]
+        assert moving and not all(pose_matches_fk(p["actual_TCP_pose"], np.asarray(stiffbayes.fk(bare, np.asarray(p["actual_q"]))))
+                                  for p in moving)
+        # ... and the move reports "finished" only once the plant has answered for the target
+        done = [p for _, p in pkts if p["actual_q"] == tuple(target) and not p["output_int_register_2"] & 0x8000]
+        assert done and pose_matches_fk(done[0]["actual_TCP_pose"], np.asarray(stiffbayes.fk(bare, np.asarray(target))))
+        # a synchronous move returns once the pose is there
+        assert control.moveJ(list(HOME_Q), 1.0, 2.0, False)
+        receive = rtde_receive.RTDEReceiveInterface(slow_fake.host, HZ)
+        try:
+            assert pose_matches_fk(receive.getActualTCPPose(), np.asarray(stiffbayes.fk(bare, np.asarray(HOME_Q))))
+        finally:
+            receive.disconnect()
+        assert wait_for(control.isSteady, timeout=2.0)
+    finally:
+        db.disconnect()
+        control.stopScript()
+        control.disconnect()
+    log = slow_fake.read_log()
+    streams = [r for r in log if r["kind"] == "disconnect" and "max_send_gap_s" in r]
+    assert streams and max(r["max_send_gap_s"] for r in streams) < 0.1
+
+
+def test_the_command_line_offers_every_option_with_the_api_defaults():
+    import dataclasses
+
+    from stiffbayes.testing.fake_ur import FakeURConfig
+    from stiffbayes.testing.fake_ur.__main__ import config_from_args, parser
+
+    assert config_from_args([]) == FakeURConfig()
+    dests = {a.dest for a in parser()._actions}
+    assert {f.name for f in dataclasses.fields(FakeURConfig)} <= dests
+    cfg = config_from_args(["--plant", "stiffbayes.testing.fake_ur:SimPlant", "--plant-kwargs", '{"seed": 3}',
+                            "--plant-hz", "5", "--finish-delay", "0.05", "--steady-delay", "0.2", "--time-scale", "25",
+                            "--min-scaled-motion", "0.03", "--version", "3.15.7.106331", "--initial-q", "0,-1,1,-1,-1,0"])
+    assert (cfg.plant_hz, cfg.finish_delay_s, cfg.steady_delay, cfg.time_scale, cfg.min_scaled_motion_s) == (5, 0.05, 0.2, 25, 0.03)
+    assert cfg.plant_kwargs == {"seed": 3} and cfg.version == (3, 15, 7, 106331) and cfg.rate == 125.0
+    assert cfg.initial_q == (0.0, -1.0, 1.0, -1.0, -1.0, 0.0)
+    text = parser().format_help()
+    for opt in ("--plant-hz", "--finish-delay", "--steady-delay", "--time-scale", "--plant-kwargs", "--control-port"):
+        assert opt in text
+    with pytest.raises(SystemExit):
+        config_from_args(["--plant-kwargs", "[1, 2]"])
