@@ -31,6 +31,9 @@ Strategies
 ``oracle``    (simulation only, a benchmark reference) the greedy design of
               ``adaptive`` linearised at the *true* stiffness: the posterior draws
               shifted so that their mean is the truth (same covariance).
+``plan``      after every reading, the optimal approximate design of the experiments
+              still needed under the current posterior (:mod:`stiffbayes.design.optimal`,
+              ``next_experiment(..., plan=True)``); measures its largest-weight candidate.
 
 Candidate poses and routes (:mod:`stiffbayes.campaign.routes`)
 ------------------------------------------------------
@@ -150,7 +153,7 @@ class _Proposer:
         rig, s = self.rig, self.s
         self.pool = None
         self.plan = None
-        if s.strategy in ("adaptive", "random", "oracle"):
+        if s.strategy in ("adaptive", "random", "oracle", "plan"):
             self.pool = candidate_pool(rig.robot, rig.envelope, home, s.n_candidates, seed=s.seed)
         elif s.strategy == "offline":
             d = offline_design(rig.robot, rig, s.max_experiments, prior, n_candidates=s.n_candidates, seed=s.seed)
@@ -190,9 +193,10 @@ class _Proposer:
             if keep.size == 0:
                 return None
             pool = pool[np.resize(keep, len(pool))]
+        plan = s.strategy == "plan"
         prop = next_experiment(draws, rig, criterion=s.criterion, n_draws=s.n_draws, seed=s.seed * 100003 + step,
-                               refine=s.refine and not excluded, candidates=pool)
-        tag = s.criterion if s.strategy == "adaptive" else f"oracle-{s.criterion}"
+                               refine=s.refine and not excluded and not plan, candidates=pool, target=s.target, prob=s.prob, plan=plan)
+        tag = {"adaptive": s.criterion, "plan": "plan"}.get(s.strategy, f"oracle-{s.criterion}")
         near = int(np.argmin(np.sum((self.pool - prop.q) ** 2, axis=1)))  # the candidate it came from (or was refined from)
         return PlannedExperiment(np.asarray(prop.q), int(prop.load_index), tag, float(prop.score), prop.why, pool_index=near)
 
@@ -252,7 +256,7 @@ class _Fitter:
             return None
         q, w = self.state.raw[0], self.state.raw[1]
         tau_g, tau_l, load = experiment_covariates(self.rig.robot, q, w)
-        return model_checks(self.state.design, self.state.samples(), self.state.cfg, seed=self.s.seed,
+        return model_checks(self.state.design, self.state.samples(), self.state.cfg, prior=self.state.prior, seed=self.s.seed,
                             covariates={"tau_g": tau_g, "tau_load": tau_l, "load": load}, experiment_ids=np.asarray(self.exp_ids))
 
     def prior_draws(self, step: int) -> np.ndarray:
@@ -586,7 +590,7 @@ def dry_run(config_or_rig, *, n: int | None = None, strategy: str | None = None,
     truth = np.asarray(config.simulation["k_true"]) if s.strategy == "oracle" and config.simulation else None
     proposer = _Proposer(config, home, truth, prior)
     fitter = _Fitter(rig, prior, s)
-    count = {"adaptive": 1, "oracle": 1, "random": n or 5}.get(s.strategy, n or s.max_experiments)
+    count = {"adaptive": 1, "oracle": 1, "plan": 1, "random": n or 5}.get(s.strategy, n or s.max_experiments)
     plans, q_now = [], home
     speed, acc = float(rig.envelope.speed_cap), float(rig.envelope.acc_cap)
     out(f"dry run: {s.strategy} campaign on rig {rig.name!r} ({rig.robot.name}); home q = {np.round(home, 4).tolist()} rad; nothing moves")
@@ -602,6 +606,6 @@ def dry_run(config_or_rig, *, n: int | None = None, strategy: str | None = None,
         except SafetyError as err:
             verdict = f"REFUSED: {err}"
         out(f"  experiment {i}: moveJ to q = {np.round(plan.q, 4).tolist()} rad ({verdict}); load {rig.load_names[plan.load_index]!r}; {plan.why}")
-    if s.strategy in ("adaptive", "oracle"):
+    if s.strategy in ("adaptive", "oracle", "plan"):
         out("  (later adaptive experiments depend on the measurements and are chosen while the campaign runs)")
     return plans

@@ -22,7 +22,11 @@ Standardized residuals
 
     with E_loo the PSIS-weighted average over the draws (weights ∝ 1/p(y_i | θ_s),
     Pareto-smoothed, :func:`arviz.psislw`): y_i is judged by a fit that did not see it,
-    so one large outlier does not hide itself.
+    so one large outlier does not hide itself. For the linear model with the normal
+    likelihood (and no load factor) they are computed in closed form from the posterior
+    linear-Gaussian model with the fit's σ and the moments of its prior
+    (:func:`gaussian_loo_residuals`; exact for ``exact-linear``), else from the PSIS
+    weights.
 PSIS-LOO
     Pareto-smoothed importance sampling (:func:`arviz.psislw`, what :func:`arviz.loo`
     runs) on the pointwise log-likelihood of at most :data:`LOO_DRAWS` evenly thinned
@@ -71,6 +75,7 @@ __all__ = [
     "loo_checks",
     "outlier_threshold",
     "find_outliers",
+    "gaussian_loo_residuals",
     "diagnose",
     "experiment_covariates",
     "misfit_message",
@@ -201,25 +206,67 @@ def _weighted_residuals(y, mu, sigma, w):
     return (np.asarray(y) - e_mu) / np.sqrt(e_s2 + v_mu)
 
 
-def find_outliers(y, mu, sigma, loglik, r_loo, threshold, *, max_outliers=None):
+def gaussian_loo_residuals(y, H, sigma, prior_mean, prior_var, left_out=()):
+    r"""Closed-form LOO-standardized residuals of the linear-Gaussian model.
+
+    The compliances have the Gaussian prior x ~ N(m, diag v) (the moments of the fit's
+    prior, :func:`~stiffbayes.inference.priors.compliance_moments`) and the readings
+    y_i = h_iᵀ x + ε_i, ε_i ~ N(0, σ_i²) (σ the fit's, posterior mean where inferred): the
+    posterior of ``exact-linear``. Leaving out the readings F,
+
+    .. math:: P_F = \mathrm{diag}(1/v) + \sum_{j \notin F} h_j h_j^T / \sigma_j^2, \qquad
+              \bar x_F = P_F^{-1} \big(m / v + \sum_{j \notin F} h_j y_j / \sigma_j^2\big);
+
+    leaving out reading i ∉ F as well, its predictive is N(h_iᵀ x̄_{F,-i}, σ_i² / (1 − ℓ_i))
+    with leverage ℓ_i = h_iᵀ P_F⁻¹ h_i / σ_i², so
+
+    .. math:: r_i = \frac{y_i - h_i^T \bar x_F}{\sigma_i \sqrt{1 - \ell_i}}
+
+    and a reading of F gets (y_i − h_iᵀ x̄_F) / √(σ_i² + h_iᵀ P_F⁻¹ h_i). Parameters: y (m,),
+    H (m, p), sigma (m,), prior_mean, prior_var (p,), left_out: indices F. Returns r (m,).
+    """
+    y, H, sigma = np.asarray(y, np.float64), np.asarray(H, np.float64), np.asarray(sigma, np.float64)
+    m, p = H.shape
+    if p == 0:
+        return y / sigma
+    f = np.asarray(list(left_out), dtype=int)
+    w = np.ones(m)
+    w[f] = 0.0
+    a = H * (w / sigma**2)[:, None]
+    # scale the unknowns to unit prior sd: P_F is then well conditioned to solve
+    sd = np.sqrt(np.asarray(prior_var, np.float64))
+    hs = H * sd[None, :]
+    p_f = np.eye(p) + (hs * (w / sigma**2)[:, None]).T @ hs
+    b = np.asarray(prior_mean, np.float64) / sd + (a * sd[None, :]).T @ y
+    c = np.linalg.cholesky(p_f)
+    z_f = np.linalg.solve(c.T, np.linalg.solve(c, b))
+    e = y - hs @ z_f
+    lev = np.sum(np.linalg.solve(c, hs.T) ** 2, axis=0) / sigma**2
+    out = np.empty(m)
+    keep = w > 0
+    out[keep] = e[keep] / (sigma[keep] * np.sqrt(np.clip(1.0 - lev[keep], 1e-12, None)))
+    out[~keep] = e[~keep] / np.sqrt(sigma[~keep] ** 2 + lev[~keep] * sigma[~keep] ** 2)
+    return out
+
+
+def find_outliers(residuals, r_loo, threshold, *, max_outliers=None):
     r"""Readings beyond ``threshold`` by a forward search that keeps one outlier from
     masking or smearing onto others.
 
     The reading with the largest |r^loo| beyond the threshold is flagged; the residuals
     of the others are then recomputed leaving out the flagged readings as well
-    (PSIS weights ∝ 1 / Π_{o ∈ flagged ∪ {i}} p(y_o | θ_s)); repeated until no reading is
-    beyond the threshold (at most ``max_outliers``, default m / 4).
+    (``residuals(flagged)`` -> (m,): :func:`gaussian_loo_residuals`, or PSIS weights
+    ∝ 1 / Π_{o ∈ flagged ∪ {i}} p(y_o | θ_s)); repeated until no reading is beyond the
+    threshold (at most ``max_outliers``, default m / 4).
 
     Returns
     -------
     flagged : list of reading indices, in the order found; r : (m,) the residuals of the
     last pass (the flagged readings keep theirs at the time they were flagged)
     """
-    import arviz as az
-
-    m = loglik.shape[1]
-    max_outliers = max(1, m // 4) if max_outliers is None else int(max_outliers)
     r = np.asarray(r_loo, np.float64).copy()
+    m = r.size
+    max_outliers = max(1, m // 4) if max_outliers is None else int(max_outliers)
     flagged: list[int] = []
     while len(flagged) < max_outliers:
         free = np.setdiff1d(np.arange(m), flagged)
@@ -230,12 +277,24 @@ def find_outliers(y, mu, sigma, loglik, r_loo, threshold, *, max_outliers=None):
         free = free[free != i]
         if free.size == 0:
             break
+        r[free] = residuals(flagged)[free]
+    return flagged, r
+
+
+def _psis_residuals(y, mu, sigma, loglik):
+    """``residuals(flagged)`` of :func:`find_outliers` by PSIS (any likelihood and forward model)."""
+    import arviz as az
+
+    sigma = np.broadcast_to(sigma, mu.shape)
+
+    def fn(flagged):
         base = loglik[:, flagged].sum(axis=1)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            lw, _ = az.psislw(-(base[None, :] + loglik[:, free].T))
-        r[free] = _weighted_residuals(y[free], mu[:, free], np.broadcast_to(sigma, mu.shape)[:, free], np.exp(lw).T)
-    return flagged, r
+            lw, _ = az.psislw(-(base[None, :] + loglik.T))
+        return _weighted_residuals(y, mu, sigma, np.exp(lw).T)
+
+    return fn
 
 
 def outlier_threshold(m: int, alpha: float = ALPHA_OUTLIER) -> float:
@@ -258,6 +317,8 @@ def diagnose(r, g, mu_over_sigma, experiment, covariates, *, alpha: float = ALPH
     """
     r = np.asarray(r, np.float64)
     m = r.size
+    if m == 0:  # no reading kept (e.g. one experiment): nothing to diagnose
+        return []
     basis = np.column_stack([g[:, np.any(g != 0, axis=0)], np.ones(m)])
     q, sv, _ = np.linalg.svd(basis, full_matrices=False)
     q = q[:, sv > 1e-10 * sv.max()]
@@ -376,7 +437,7 @@ def _draw_arrays(design, samples, cfg, seed=0):
 
 
 # ----------------------------------------------------------------- the verdict
-def model_checks(design, samples, cfg, *, covariates=None, experiment_ids=None, seed=0) -> dict:
+def model_checks(design, samples, cfg, *, prior=None, covariates=None, experiment_ids=None, seed=0) -> dict:
     r"""All checks of one fit (module docstring), a JSON-ready dict.
 
     Parameters
@@ -384,6 +445,8 @@ def model_checks(design, samples, cfg, *, covariates=None, experiment_ids=None, 
     design : the fit's :class:`~stiffbayes.inference.model.Design`
     samples : the fit's constrained draws (``log_k``, ``sigma``, ``load_scale``), (C, D, ...)
     cfg : the fit's model options (``likelihood``, ``forward``, ``nu``)
+    prior : the fit's :class:`~stiffbayes.inference.priors.Prior` (the closed-form LOO
+        residuals use its compliance moments)
     covariates : dict with ``tau_g`` (E, n), ``tau_load`` (E, n), ``load`` (E,) per
         experiment (:func:`experiment_covariates`), optional
     experiment_ids : (E,) the experiment ids of the design's experiment indices
@@ -415,7 +478,25 @@ def model_checks(design, samples, cfg, *, covariates=None, experiment_ids=None, 
     loo = loo_checks(y, mu_t, sig_t, ll)
     k = loo["pareto_k"]
     thr = outlier_threshold(m)
-    out_rows, r_loo = find_outliers(y, mu_t, sig_t, ll, loo["residual_loo"], thr)
+    idx = np.flatnonzero(np.asarray(design.identified))
+    if cfg.forward == "linear" and cfg.likelihood == "normal" and "load_scale" not in flat and idx.size:
+        # the linear-Gaussian model: LOO in closed form (PSIS misjudges the others once a
+        # gross outlier has pulled the posterior, its k̂ > 1; the draws' own moments of x
+        # are useless for a weakly identified joint, whose x is far from Gaussian)
+        from stiffbayes.inference.priors import compliance_moments
+
+        pm, psd = compliance_moments(prior) if prior is not None else (np.exp(-flat["log_k"]).mean(0), 1e3 * np.exp(-flat["log_k"]).mean(0))
+        h_id, s_bar0 = np.asarray(design.H, np.float64)[rows][:, idx], np.sqrt((sig**2).mean(axis=0))
+
+        def residuals(flagged):
+            return gaussian_loo_residuals(y, h_id, s_bar0, np.asarray(pm)[idx], np.asarray(psd)[idx] ** 2, flagged)
+
+        loo["residual_loo"] = residuals(())
+        loo_kind = "gaussian"
+    else:
+        residuals = _psis_residuals(y, mu_t, sig_t, ll)
+        loo_kind = "psis"
+    out_rows, r_loo = find_outliers(residuals, loo["residual_loo"], thr)
     outliers = sorted({int(ids[exp[i]]) for i in out_rows})
     bad_k = np.flatnonzero(k > KHAT_BAD)
 
@@ -466,6 +547,7 @@ def model_checks(design, samples, cfg, *, covariates=None, experiment_ids=None, 
         "outlier_threshold": thr,
         "max_abs_residual": float(np.max(np.abs(r_loo))) if m else 0.0,
         "elpd_loo": loo["elpd_loo"],
+        "loo_residuals": loo_kind,
         "p_loo": loo["p_loo"],
         "diagnosis": diagnosis,
         "correlations": [dict(d) for d in corr[:5]],

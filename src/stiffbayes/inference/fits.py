@@ -207,7 +207,7 @@ def fit_design(
     if checks is not False:
         t1 = time.perf_counter()
         ctx = checks if isinstance(checks, dict) else {}
-        checked = model_checks(design, samples, cfg, seed=seed, **ctx)
+        checked = model_checks(design, samples, cfg, prior=prior, seed=seed, **ctx)
         info["checks_wall_s"] = time.perf_counter() - t1
     return Posterior(
         idata,
