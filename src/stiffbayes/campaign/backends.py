@@ -45,11 +45,13 @@ def _simulated_backends(config: CampaignConfig, home: np.ndarray) -> Backends:
         raise ConfigurationError(f"{config.source}: a simulated rig needs a [simulation] table (k_true or truth_seed)")
     k = np.asarray(sim["k_true"], dtype=np.float64)
     seed = int(sim.get("seed", 0))
-    robot = SimulatedRobot(rig.robot, k, seed=seed, gravity=bool(sim.get("gravity", True)), q_noise=float(sim.get("q_noise", 0.0)), q_start=home)
+    robot = SimulatedRobot(rig.robot, k, seed=seed, gravity=bool(sim.get("gravity", True)), q_noise=float(sim.get("q_noise", 0.0)), q_start=home,
+                           effects=sim.get("effects"))
 
     def sensors(experiment: int) -> dict:
-        # one seeded noise stream per (experiment, sensor): a resumed campaign draws the same noise
-        return {nm: SimulatedSensor(robot, s, seed=np.random.SeedSequence([seed, int(experiment), i, 0x5E45]))
+        # one seeded noise stream per (experiment, sensor): a resumed campaign draws the same noise;
+        # the name keys the sensor's fixture errors and drift (the same physical sensor every experiment)
+        return {nm: SimulatedSensor(robot, s, seed=np.random.SeedSequence([seed, int(experiment), i, 0x5E45]), name=nm)
                 for i, (nm, s) in enumerate(rig.sensors.items())}
 
     return Backends(robot=robot, sensors=sensors, load_handler=AutomaticLoadHandler(), is_real=False, truth=k, close=robot.close)

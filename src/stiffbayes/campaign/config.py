@@ -36,7 +36,7 @@ __all__ = [
     "DEMO_DESCRIPTION",
 ]
 
-STRATEGIES = ("adaptive", "random", "offline", "thesis", "oracle")
+STRATEGIES = ("adaptive", "random", "offline", "thesis", "oracle", "plan")
 _FINAL_METHODS = ("nuts", "laplace", "emcee")
 #: log-sd of the simulated truth around the robot's nominal stiffness (default)
 TRUTH_LOG_SD = 0.5
@@ -152,7 +152,8 @@ class CampaignConfig:
     settings : CampaignSettings
     prior : stiffbayes.inference.priors.Prior or None (None: the robot's default prior)
     simulation : dict — for a simulated rig: ``k_true`` (n,) [Nm/rad] (hidden from the
-        estimator), ``seed`` (noise), ``gravity`` (bool), ``q_noise`` [rad]
+        estimator), ``seed`` (noise), ``gravity`` (bool), ``q_noise`` [rad], and
+        ``effects`` (the non-ideal effects, :func:`simulation_from_dict`) when any
     store : Path or None — the store named by the config file
     source : the config file (or "")
     allowed_drivers : raw ``module:callable`` drivers the command line allowed for this
@@ -169,7 +170,7 @@ class CampaignConfig:
 
 
 _CONFIG_KEYS = {"rig", "store", "campaign", "prior", "simulation"}
-_SIM_KEYS = {"k_true", "truth_seed", "truth_log_sd", "seed", "gravity", "q_noise"}
+_SIM_KEYS = {"k_true", "truth_seed", "truth_log_sd", "seed", "gravity", "q_noise", "realistic", "effects"}
 
 
 def draw_true_stiffness(robot, seed: int, log_sd: float = TRUTH_LOG_SD) -> np.ndarray:
@@ -186,12 +187,48 @@ def draw_true_stiffness(robot, seed: int, log_sd: float = TRUTH_LOG_SD) -> np.nd
 
 def simulation_from_dict(d: dict, robot, where: str = "[simulation]") -> dict:
     """The validated ``[simulation]`` table: ``k_true`` (given, or drawn by
-    :func:`draw_true_stiffness` from ``truth_seed``/``truth_log_sd``), ``seed``, ``gravity``, ``q_noise``."""
+    :func:`draw_true_stiffness` from ``truth_seed``/``truth_log_sd``), ``seed``, ``gravity``, ``q_noise``,
+    and the simulator's non-ideal effects.
+
+    Effects (each off unless named; :mod:`stiffbayes.hardware.sim_effects` for their
+    meaning, units and the realistic magnitudes): ``realistic = true`` switches on the
+    documented realistic set, and the effect keys set or override single effects::
+
+        [simulation]
+        truth_seed = 3
+        realistic = true                  # optional: every effect at its realistic size
+        load_error_sd = 0.01              # true force = nominal x (1 + eps) per application
+        pull_bias = -0.03                 # mean eps of force pulls (pulley friction)
+        drift_per_s = 1e-3                # baseline drift rate sd [sensor sigma / s]
+        outlier_rate = 0.01               # probability of a gross error per reading
+        outlier_sd = 20.0                 # its sd [sensor sigma]
+        [simulation.harmonic_drive]       # or harmonic_drive = true (around k_true)
+        k1 = [...]; k2 = [...]; k3 = [...]   # Nm/rad, k1 <= k2 <= k3
+        t1 = [...]; t2 = [...]               # Nm, 0 < t1 < t2
+        [simulation.hysteresis]           # or hysteresis = true
+        band = [...]                      # rad, full lost-motion band per joint
+        torque = [...]                    # Nm swing over which it is crossed
+        [[simulation.links]]              # or links = true (assumed UR5 tubes)
+        joint = 2                         # the link joint 2 carries
+        outer_d = 0.09; inner_d = 0.082; length = 0.425; e = 70e9; nu = 0.33
+        [simulation.fixture]              # tolerances of the hand-measured geometry
+        offset_sd = 0.002                 # m, every sensor's tool offset
+        anchor_sd = 0.003                 # m, wire anchors
+        load_offset_sd = 0.002            # m, where each load hangs (cantilever)
+        [simulation.fixture.tracker]      # one sensor (by its rig name) on its own
+        offset_sd = 0.0005
+
+    The result keeps the effects, normalised (shorthands resolved), under ``effects``
+    (absent when there are none: the ideal simulator, unchanged).
+    """
+    from stiffbayes.hardware.sim_effects import EFFECT_KEYS, effects_from_dict, merge_effects, realistic_effects
+
     if not isinstance(d, dict):
         raise ConfigurationError(f"{where}: expected a table, got {type(d).__name__}")
-    unknown = sorted(set(d) - _SIM_KEYS)
+    known = _SIM_KEYS | set(EFFECT_KEYS)
+    unknown = sorted(set(d) - known)
     if unknown:
-        raise ConfigurationError(f"{where}: unknown key {unknown[0]!r} (known: {', '.join(sorted(_SIM_KEYS))})")
+        raise ConfigurationError(f"{where}: unknown key {unknown[0]!r} (known: {', '.join(sorted(known))})")
     n = robot.n_joints
     if "k_true" in d:
         k = np.asarray(d["k_true"], dtype=np.float64) if isinstance(d["k_true"], list) else None
@@ -206,6 +243,15 @@ def simulation_from_dict(d: dict, robot, where: str = "[simulation]") -> dict:
            "q_noise": float(d.get("q_noise", 0.0))}
     if out["q_noise"] < 0 or not math.isfinite(out["q_noise"]):
         raise ConfigurationError(f"{where}: key 'q_noise' must be >= 0 [rad]")
+    realistic = d.get("realistic", False)
+    if not isinstance(realistic, bool):
+        raise ConfigurationError(f"{where}: key 'realistic' must be true or false, got {realistic!r}")
+    effects = dict(realistic_effects(robot, k)) if realistic else {}
+    if "effects" in d:  # a stored, already normalised table
+        effects = merge_effects(effects, effects_from_dict(d["effects"], robot, k, f"{where} effects"))
+    effects = merge_effects(effects, effects_from_dict({key: v for key, v in d.items() if key in EFFECT_KEYS}, robot, k, where))
+    if effects:
+        out["effects"] = effects
     return out
 
 
@@ -244,6 +290,10 @@ def campaign_config_from_dict(doc: dict, *, where: str = "campaign", base_dir=No
     sim = {}
     if hw == "sim" or "simulation" in doc:
         sim = simulation_from_dict(doc.get("simulation", {}), rig.robot, f"{where} [simulation]")
+        for name, tol in sim.get("effects", {}).get("fixture", {}).items():
+            if isinstance(tol, dict) and name not in rig.sensors:
+                raise ConfigurationError(f"{where} [simulation]: key 'fixture.{name}': the rig has no sensor {name!r} "
+                                         f"(sensors: {', '.join(rig.sensors)})")
     store = None
     if "store" in doc:
         if not isinstance(doc["store"], str):
@@ -309,18 +359,23 @@ DEMO_DESCRIPTION = (
 )
 
 
-def demo_config(seed: int = 0, *, max_experiments: int = 40, target: float = 0.10, criterion: str = "A") -> CampaignConfig:
+def demo_config(seed: int = 0, *, max_experiments: int = 40, target: float = 0.10, criterion: str = "A",
+                realistic: bool = False) -> CampaignConfig:
     """The embedded demo campaign (:data:`DEMO_RIG`, :data:`DEMO_DESCRIPTION`).
 
     The hidden truth is :func:`draw_true_stiffness` (robot, seed) — within a factor
     e^0.5 of the UR5's nominal stiffness at one sd —, the noise seed is ``seed``.
+    ``realistic``: the simulator runs the realistic effects
+    (:func:`stiffbayes.hardware.sim_effects.realistic_effects`: harmonic-drive curves
+    around the truth, lost motion, compliant links, fixture and load errors, drift,
+    outliers) while the estimator still assumes ideal springs.
     """
     from stiffbayes.campaign.rig import rig_from_dict
 
     rig = rig_from_dict(DEMO_RIG, where="demo rig")
     settings = CampaignSettings(strategy="adaptive", criterion=criterion, target=target, max_experiments=max_experiments, seed=int(seed),
                                 refine=False, laplace_draws=4000, final_method="nuts", final_chains=4, final_samples=500, final_warmup=500)
-    sim = simulation_from_dict({"truth_seed": int(seed), "seed": int(seed)}, rig.robot, "demo simulation")
+    sim = simulation_from_dict({"truth_seed": int(seed), "seed": int(seed), "realistic": bool(realistic)}, rig.robot, "demo simulation")
     return CampaignConfig(rig=rig, settings=settings, simulation=sim, source="demo")
 
 

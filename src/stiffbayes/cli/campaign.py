@@ -4,7 +4,7 @@
 - ``stiffbayes campaign resume STORE [--armed] [--allow-driver M:F | --rig RIG.toml]``
 - ``stiffbayes campaign export STORE --out data.csv``
 - ``stiffbayes report post.nc|store.db --out report.html``
-- ``stiffbayes demo [--seed S] [--out DIR]``
+- ``stiffbayes demo [--seed S] [--out DIR] [--realistic]``
 
 Errors a user can cause end in one line on stderr with exit status 2 (``cli.main``).
 A store never names code to run: resume, report and export refuse a store whose rig
@@ -170,6 +170,8 @@ def demo_cmd(
     out: Path = typer.Option(Path("demo-out"), "--out", help="folder for store.db, posterior.nc, report.html"),
     max_experiments: int = typer.Option(40, "--max-experiments", help="budget of experiments"),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="show the progress bar"),
+    realistic: bool = typer.Option(False, "--realistic", help="simulate a real robot: harmonic-drive curves, lost motion, "
+                                   "compliant links, fixture and load errors, drift, outliers (stiffbayes.hardware.sim_effects)"),
 ) -> None:
     """Adaptive campaign on a simulated UR5 with a laser tracker until ±10 % (or 40 experiments)."""
     from stiffbayes.campaign.loop import DEMO_DESCRIPTION, demo_config, run_campaign
@@ -182,8 +184,11 @@ def demo_cmd(
         p = Path(str(store) + suffix)
         if p.exists():
             p.unlink()
-    cfg = demo_config(seed, max_experiments=max_experiments)
+    cfg = demo_config(seed, max_experiments=max_experiments, realistic=realistic)
     typer.echo(DEMO_DESCRIPTION)
+    if realistic:
+        typer.echo("realistic simulator: " + ", ".join(sorted(cfg.simulation.get("effects", {})))
+                   + " (the estimator still assumes ideal springs; the truth printed below is the curves' middle slope K2)")
     result = run_campaign(cfg, store, progress=progress, out=_echo_err)
     _finish(result, 0.95)
     post_path = result.posterior.to_netcdf(out / "posterior.nc")

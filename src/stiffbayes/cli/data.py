@@ -17,6 +17,12 @@ Load syntax (``--load``, repeatable; every pose is measured under every load)::
 e.g. ``--load mass:1.904@0.5,0,0 --load pull:50@1,0,0``. A hanging mass has no
 moment about a vertical joint axis (UR5 joint 1): add a horizontal pull to identify it.
 
+A real robot is not an ideal spring (:mod:`stiffbayes.hardware.sim_effects`):
+``--realistic`` switches on every non-ideal effect at its documented realistic size,
+``--effects hd,hysteresis,links,fixture,loads,drift,outliers`` a subset of them, and
+``--simulation FILE.toml`` sets effects by value (the effect keys of a campaign's
+``[simulation]`` table, e.g. ``[simulation.harmonic_drive] k1 = [...]``), over the others.
+
 Bad input ends in one line on stderr, exit status 2, and nothing is written.
 """
 
@@ -80,6 +86,34 @@ def _number(text: str, name: str, *, positive=False, integer=False):
     return v
 
 
+#: ``--effects`` names -> the effect keys of the realistic set they switch on
+EFFECT_CHOICES = {"hd": ("harmonic_drive",), "hysteresis": ("hysteresis",), "links": ("links",), "fixture": ("fixture",),
+                  "loads": ("load_error_sd", "pull_bias"), "drift": ("drift_per_s",), "outliers": ("outlier_rate", "outlier_sd")}
+
+
+def _effects(rob, k, realistic: bool, names, path):
+    """The simulator's effects from ``--realistic``, ``--effects`` and ``--simulation``."""
+    from stiffbayes._io import read_toml
+    from stiffbayes.hardware.sim_effects import EFFECT_KEYS, effects_from_dict, merge_effects, realistic_effects
+
+    real = realistic_effects(rob, k) if realistic or names else {}
+    fx = dict(real) if realistic else {}
+    for nm in [x.strip() for x in (names or "").split(",") if x.strip()]:
+        if nm not in EFFECT_CHOICES:
+            raise ConfigurationError(f"option --effects: unknown effect {nm!r} (known: {', '.join(EFFECT_CHOICES)})")
+        fx.update({key: real[key] for key in EFFECT_CHOICES[nm]})
+    if path is not None:
+        p, doc = read_toml(path, "simulation effects")
+        table = doc.get("simulation", doc)
+        if not isinstance(table, dict):
+            raise ConfigurationError(f"{p}: [simulation] must be a table")
+        extra = sorted(set(table) - set(EFFECT_KEYS))
+        if extra:
+            raise ConfigurationError(f"{p} [simulation]: unknown effect key {extra[0]!r} (known: {', '.join(EFFECT_KEYS)})")
+        fx = merge_effects(fx, effects_from_dict(table, rob, k, f"{p} [simulation]"))
+    return fx
+
+
 def _sensor(kind, robot, sigma, offset, anchor, axis, design_sensor):
     from stiffbayes.mechanics import sensors as s
 
@@ -119,6 +153,11 @@ def simulate(
     seed: str = typer.Option("0", "--seed", help="Seed of the poses and of the sensor noise."),
     gravity: bool = typer.Option(True, "--gravity/--no-gravity", help="Include the links' weight in the physics."),
     out: str = typer.Option("data.csv", "--out", help="Output table (.csv or .parquet); the sidecar .toml goes beside it."),
+    realistic: bool = typer.Option(False, "--realistic", help="Every non-ideal effect at its realistic size (harmonic drives, "
+                                   "lost motion, compliant links, fixture and load errors, drift, outliers)."),
+    effects: Optional[str] = typer.Option(None, "--effects", help="Some realistic effects: a comma list of "
+                                          "hd,hysteresis,links,fixture,loads,drift,outliers."),
+    simulation: Optional[str] = typer.Option(None, "--simulation", help="A TOML file whose [simulation] effect keys set effects by value."),
 ) -> None:
     """Simulate a stiffness campaign and write data.csv + data.toml (atomically)."""
     from stiffbayes.data.table import make_dataset, write_table
@@ -158,8 +197,9 @@ def simulate(
     sensor_model = _sensor(kind, rob, sig, offset, anchor, axis, design_sensor)
     name = _SENSOR_NAMES[kind]
 
-    sim = SimulatedRobot(rob, k, seed=seed_v, gravity=gravity)
-    backend = sim.sensor(sensor_model, sigma=sig)
+    fx = _effects(rob, k, realistic, effects, simulation)
+    sim = SimulatedRobot(rob, k, seed=seed_v, gravity=gravity, effects=fx or None)
+    backend = sim.sensor(sensor_model, sigma=sig, name=name)
     q_rows, w_rows, values = [], [], []
     for q in q_design:  # one experiment per pose and load, as on a real rig
         for ld in loads:
@@ -180,7 +220,8 @@ def simulate(
         loads=labels,
     )
     table, side = write_table(ds, out_path)
-    typer.echo(f"wrote {table} ({len(ds.frame)} readings, {len(q_rows)} experiments) and {side}")
+    typer.echo(f"wrote {table} ({len(ds.frame)} readings, {len(q_rows)} experiments) and {side}"
+               + (f"; simulated effects: {', '.join(sorted(fx))}" if fx else ""))
 
 
 def register(app: typer.Typer) -> None:

@@ -21,11 +21,31 @@ small base-frame rotation exp([ε]×) R with ε ~ N(0, σ²/2 I).
 
 Everything is deterministic for a seed (NumPy ``default_rng``; sensor streams are
 spawned from the robot's seed unless given their own).
+
+Non-ideal effects (``effects=``, :mod:`stiffbayes.hardware.sim_effects`; each off unless
+named, and with none the numbers are the ideal simulator's bit for bit)
+    harmonic-drive joints δq = φ(τ) (:func:`stiffbayes.mechanics.joints.deflection_exact_hd`
+    instead of K δq = τ); a lost-motion band whose state (the play operator,
+    :func:`stiffbayes.mechanics.joints.play_step`) is advanced at every state change
+    (move, load on, load off) by the joint torques there: the link side is
+    q + δq + u with δq = φ(τ(q + δq + u)) solved by Newton for the current u and u
+    updated by fixed-point iteration (it converges in a few steps: |∂u/∂τ ∂τ/∂q| ~ 1e-3);
+    compliant links (:mod:`stiffbayes.mechanics.links`): the tool moves by the small twist
+    C_links(q') w (the true load's wrench; first order, no feedback on the joint
+    torques), which every sensor but the link-side encoders sees; fixture errors
+    (each named sensor's true offset / anchor / axis and each load case's true
+    attachment point, drawn once per rig from the tolerances); load errors (true
+    force = nominal × (1 + ε) per application); a linear baseline drift of each
+    sensor in the simulated clock (``clock_s``: ``move_time_s`` per move,
+    ``load_time_s`` per load change); rare gross outliers. The effect streams are
+    seeded apart from the noise streams. :attr:`SimulatedRobot.truth` holds what was
+    drawn (tests and studies only).
 """
 
 from __future__ import annotations
 
 import math
+import zlib
 
 import jax
 import jax.numpy as jnp
@@ -36,11 +56,16 @@ from stiffbayes.kinematics.chain import fk
 from stiffbayes.kinematics.robot import Robot
 from stiffbayes.mechanics.elastostatics import deflection_exact
 from stiffbayes.mechanics.loads import ForcePull, HangingMass, wrench_base
+from stiffbayes.hardware.sim_effects import effects_from_dict
 from stiffbayes.mechanics.sensors import (
+    DialGauge,
+    JointEncoders,
+    PointTracker,
     PoseTracker,
     Sensor,
     differential,
     matrix_from_rotvec,
+    WirePotentiometer,
     reading,
     rotvec_from_matrix,
 )
@@ -62,9 +87,11 @@ class SimulatedRobot:
         where it really is (the campaign should store ``actual_q``, not the command)
     q_start : (n,), optional, initial motor-side configuration (default: 0 clipped
         into the joint limits)
+    effects : dict, optional, the non-ideal effects (module docstring,
+        :mod:`stiffbayes.hardware.sim_effects`; e.g. ``realistic_effects(robot, k_true)``)
     """
 
-    def __init__(self, robot, k_true, *, seed=0, gravity=True, q_noise=0.0, q_start=None):
+    def __init__(self, robot, k_true, *, seed=0, gravity=True, q_noise=0.0, q_start=None, effects=None):
         if not isinstance(robot, Robot):
             raise ConfigurationError(f"argument 'robot': expected a Robot, got {type(robot).__name__}")
         n = robot.n_joints
@@ -89,6 +116,106 @@ class SimulatedRobot:
         self._version = 0  # bumped whenever the physical state changes
         self._cache: tuple[int, np.ndarray] | None = None
         self.n_moves = 0
+        self.clock_s = 0.0
+        self._seed = int(seed)
+        self._setup_effects(effects_from_dict(effects, robot, k, "argument 'effects'"))
+
+    # ------------------------------------------------------------------- effects
+    def _setup_effects(self, fx: dict) -> None:
+        from stiffbayes.mechanics.joints import HarmonicDrive, LostMotion
+        from stiffbayes.mechanics.links import Tube
+
+        self._fx = fx
+        n = self.robot.n_joints
+        hd = fx.get("harmonic_drive")
+        self._hd = HarmonicDrive(*(np.asarray(hd[k]) for k in ("k1", "k2", "k3", "t1", "t2")), width=np.asarray(hd["width"])) if hd else None
+        hy = fx.get("hysteresis")
+        self._lm = LostMotion(np.asarray(hy["band"]), np.asarray(hy["torque"])) if hy else None
+        if self._lm is not None and self._hd is None:
+            self._hd = HarmonicDrive.linear(self.__k_true)
+        self._play = np.zeros(n)  # play-operator state [Nm]: the virgin joint
+        self._u = np.zeros(n)  # lost-motion offset [rad] now
+        self._links = {}
+        for t in fx.get("links", []):
+            self._links[t["joint"]] = (np.asarray(t["compliance"]) if "compliance" in t
+                                       else Tube(t["outer_d"], t["inner_d"], t["length"], t["e"], t["nu"]))
+        self._fixture = fx.get("fixture", {})
+        self._fx_rng = np.random.default_rng(np.random.SeedSequence([self._seed, 0xEFFEC7]))
+        self._true_load = None
+        self._twist_cache = (None, None)
+        self._truth = {"effects": fx, "sensors": {}, "load_offsets": {}, "load_factors": [], "drift_per_s": {}, "outliers": []}
+
+    def _named_rng(self, tag: int, name: str):
+        return np.random.default_rng(np.random.SeedSequence([self._seed, tag, zlib.crc32(name.encode())]))
+
+    def _true_sensor(self, name: str, sensor):
+        """The sensor as mounted (fixture errors drawn once per name), or ``sensor`` itself."""
+        fix = self._fixture
+        if not fix or isinstance(sensor, JointEncoders):
+            return sensor
+        if name in self._truth["sensors"]:
+            return self._truth["sensors"][name]["model"]
+        own = fix.get(name, {})
+        sd = {k: float(own.get(k, fix.get(k, 0.0))) for k in ("offset_sd", "anchor_sd", "axis_sd")}
+        rng = self._named_rng(0xF1C5, name)
+        off = np.asarray(sensor.offset_tool) + rng.normal(0.0, 1.0, 3) * sd["offset_sd"]
+        rec = {"offset": off.tolist()}
+        if isinstance(sensor, PointTracker):
+            true = PointTracker(off, sensor.sigma)
+        elif isinstance(sensor, PoseTracker):
+            true = PoseTracker(off, sensor.sigma)
+        elif isinstance(sensor, WirePotentiometer):
+            anchor = np.asarray(sensor.anchor_base) + rng.normal(0.0, 1.0, 3) * sd["anchor_sd"]
+            true = WirePotentiometer(anchor, off, sensor.sigma, range_m=sensor.range_m)
+            rec["anchor"] = anchor.tolist()
+        elif isinstance(sensor, DialGauge):
+            axis = np.asarray(matrix_from_rotvec(rng.normal(0.0, 1.0, 3) * sd["axis_sd"])) @ np.asarray(sensor.axis_base)
+            true = DialGauge(axis, off, sensor.sigma)
+            rec["axis"] = axis.tolist()
+        else:  # pragma: no cover - every sensor kind is above
+            return sensor
+        rec["model"] = true
+        self._truth["sensors"][name] = rec
+        return true
+
+    def _drift_rate(self, name: str, m: int, sigma: float) -> np.ndarray | None:
+        rate = self._fx.get("drift_per_s", 0.0)
+        if not rate:
+            return None
+        if name not in self._truth["drift_per_s"]:
+            self._truth["drift_per_s"][name] = (self._named_rng(0xD21F7, name).normal(0.0, 1.0, m) * rate * sigma).tolist()
+        return np.asarray(self._truth["drift_per_s"][name])
+
+    def _make_true_load(self, load):
+        fx, fix = self._fx, self._fixture
+        sd, bias = fx.get("load_error_sd", 0.0), fx.get("pull_bias", 0.0) if isinstance(load, ForcePull) else 0.0
+        off_sd = fix.get("load_offset_sd", 0.0)
+        if not (sd or bias or off_sd):
+            return load
+        offset = np.asarray(load.offset_tool)
+        if off_sd:
+            key = load.label
+            if key not in self._truth["load_offsets"]:
+                self._truth["load_offsets"][key] = (offset + self._named_rng(0x10AD, key).normal(0.0, off_sd, 3)).tolist()
+            offset = np.asarray(self._truth["load_offsets"][key])
+        factor = 1.0 + bias + (self._fx_rng.normal(0.0, sd) if sd else 0.0)
+        self._truth["load_factors"].append((load.label, factor))
+        if isinstance(load, HangingMass):
+            return HangingMass(float(load.mass) * factor, offset, label=load.label)
+        return ForcePull(float(load.force) * factor, np.asarray(load.direction_base), offset, payload=float(load.payload), label=load.label)
+
+    @property
+    def truth(self) -> dict:
+        """What the simulator drew (tests and studies only, never the estimator): ``k_true``,
+        the normalised ``effects``, the mounted ``sensors`` (offset / anchor / axis per name),
+        the true ``load_offsets`` per load label, the ``load_factors`` (label, 1 + ε) per
+        application, the ``drift_per_s`` rates per sensor name, the ``outliers`` (sensor
+        name, clock, size) and the current lost-motion offset ``lost_motion`` [rad]."""
+        t = {k: v for k, v in self._truth.items() if k != "sensors"}
+        t["sensors"] = {nm: {k: v for k, v in rec.items() if k != "model"} for nm, rec in self._truth["sensors"].items()}
+        t["k_true"] = self.__k_true.tolist()
+        t["lost_motion"] = self._u.tolist()
+        return t
 
     # ----------------------------------------------------------------- internals
     def _alive(self, what: str) -> None:
@@ -107,13 +234,58 @@ class SimulatedRobot:
     def _changed(self) -> None:
         self._version += 1
         self._cache = None
+        if self._lm is not None:  # the play operator sees every state the arm passes through
+            self._link_q()
 
     def _link_q(self) -> np.ndarray:
         """True link-side configuration q + δq under the current load (and gravity)."""
         if self._cache is None or self._cache[0] != self._version:
-            dq = deflection_exact(self.robot, self._q, self._load, self.__k_true, gravity=self.gravity)
+            if self._hd is None:
+                load = self._true_load if self._load is not None else None
+                dq = deflection_exact(self.robot, self._q, load, self.__k_true, gravity=self.gravity)
+            else:
+                dq = self._curve_equilibrium()
             self._cache = (self._version, self._q + np.asarray(dq))
         return self._cache[1]
+
+    def _curve_equilibrium(self) -> np.ndarray:
+        from stiffbayes.mechanics.joints import deflection_exact_hd, play_step
+
+        load = self._true_load if self._load is not None else None
+        u = self._u
+        for _ in range(50):
+            dq, tau = deflection_exact_hd(self.robot, self._q, load, self._hd, offset=u, gravity=self.gravity, return_torque=True)
+            if self._lm is None:
+                return np.asarray(dq)
+            state, u_new = (np.asarray(x) for x in play_step(self._lm, self._play, tau))
+            done = np.max(np.abs(u_new - u)) <= 1e-15
+            u = u_new
+            if done:
+                break
+        self._play, self._u = state, u
+        return np.asarray(dq) + u
+
+    def _link_twist(self) -> np.ndarray | None:
+        """Small TCP twist [δp; δθ] of the compliant links under the true load (None: rigid links)."""
+        if not self._links or self._load is None:
+            return None
+        if self._twist_cache[0] != self._version:
+            from stiffbayes.mechanics.links import link_tcp_displacement
+
+            ql = self._link_q()
+            w = np.asarray(wrench_base(self.robot, self._true_load, ql))
+            self._twist_cache = (self._version, np.asarray(link_tcp_displacement(self.robot, ql, w, self._links)))
+        return self._twist_cache[1]
+
+    def _pose(self) -> np.ndarray:
+        """True TCP pose: the joints' deflection, then the links' twist."""
+        t = np.asarray(fk(self.robot, self._link_q()))
+        tw = self._link_twist()
+        if tw is not None:
+            t = t.copy()
+            t[:3, :3] = np.asarray(matrix_from_rotvec(tw[3:])) @ t[:3, :3]
+            t[:3, 3] += tw[:3]
+        return t
 
     # ------------------------------------------------------------ robot interface
     def move_joints(self, q, speed=None, acceleration=None) -> None:
@@ -134,6 +306,7 @@ class SimulatedRobot:
         self._q = q
         self._stopped = False
         self.n_moves += 1
+        self.clock_s += self._fx.get("move_time_s", 10.0)
         self._changed()
 
     def actual_q(self) -> np.ndarray:
@@ -144,12 +317,12 @@ class SimulatedRobot:
     def tcp_pose(self) -> np.ndarray:
         """True (deflected) TCP pose in the base frame, 4x4."""
         self._alive("tcp_pose")
-        return np.asarray(fk(self.robot, self._link_q()))
+        return self._pose()
 
     def tcp_wrench(self) -> np.ndarray:
-        """Wrench [f; m] the current load exerts at the TCP (base frame, deflected pose), (6,)."""
+        """Wrench [f; m] the current (true) load exerts at the TCP (base frame, deflected pose), (6,)."""
         self._alive("tcp_wrench")
-        return np.asarray(wrench_base(self.robot, self._load, self._link_q()))
+        return np.asarray(wrench_base(self.robot, self._true_load if self._load is not None else None, self._link_q()))
 
     def is_steady(self) -> bool:
         """The simulated arm settles instantly: True while open."""
@@ -181,7 +354,9 @@ class SimulatedRobot:
         pay, cap = float(load.payload_kg), float(self.robot.payload_max)
         if cap > 0 and pay > cap:
             raise SafetyError(f"argument 'load': payload {pay} kg exceeds {self.robot.name!r}'s rating of {cap} kg")
+        self._true_load = self._make_true_load(load)
         self._load = load
+        self.clock_s += self._fx.get("load_time_s", 30.0)
         self._changed()
 
     def remove_load(self) -> None:
@@ -189,6 +364,8 @@ class SimulatedRobot:
         self._alive("remove_load")
         if self._load is not None:
             self._load = None
+            self._true_load = None
+            self.clock_s += self._fx.get("load_time_s", 30.0)
             self._changed()
 
     # -------------------------------------------------------------------- helpers
@@ -200,9 +377,9 @@ class SimulatedRobot:
         """A fresh, deterministic child seed of this rig (for sensors)."""
         return self._seeds.spawn(1)[0]
 
-    def sensor(self, sensor, *, seed=None, sigma=None) -> "SimulatedSensor":
+    def sensor(self, sensor, *, seed=None, sigma=None, name=None) -> "SimulatedSensor":
         """A :class:`SimulatedSensor` reading ``sensor`` on this rig."""
-        return SimulatedSensor(self, sensor, seed=seed, sigma=sigma)
+        return SimulatedSensor(self, sensor, seed=seed, sigma=sigma, name=name)
 
     def measure(self, q, load, sensor):
         """One experiment like a real rig: move, read unloaded, apply the load, read, remove it.
@@ -256,9 +433,11 @@ class SimulatedSensor:
     sigma : float, optional, the true σ (default ``sensor.sigma``; needed when the
         model says "infer"); σ is the sd of a differential reading, each absolute
         ``read()`` gets noise of sd σ/√2.
+    name : str, optional, the rig's name of the sensor (default its kind): the key of
+        its fixture errors and drift, the same for every backend of one physical sensor
     """
 
-    def __init__(self, sim_robot, sensor, *, seed=None, sigma=None):
+    def __init__(self, sim_robot, sensor, *, seed=None, sigma=None, name=None):
         if not isinstance(sim_robot, SimulatedRobot):
             raise ConfigurationError(f"argument 'sim_robot': expected a SimulatedRobot, got {type(sim_robot).__name__}")
         if not isinstance(sensor, Sensor):
@@ -274,8 +453,16 @@ class SimulatedSensor:
         self.sim_robot = sim_robot
         self.sensor = sensor
         self.sigma = true_sigma
-        self._rng = np.random.default_rng(sim_robot.spawn_seed() if seed is None else seed)
+        self.name = sensor.kind if name is None else str(name)
+        ss = sim_robot.spawn_seed() if seed is None else seed
+        self._rng = np.random.default_rng(ss)
         self._cache: tuple[int, np.ndarray] | None = None
+        fx = sim_robot._fx
+        self._outliers = (float(fx.get("outlier_rate", 0.0)), float(fx.get("outlier_sd", 0.0)) * true_sigma)
+        self._fx_rng = None
+        if self._outliers[0] > 0:
+            base = ss if isinstance(ss, np.random.SeedSequence) else np.random.SeedSequence(ss)
+            self._fx_rng = np.random.default_rng(np.random.SeedSequence(base.entropy, spawn_key=tuple(base.spawn_key) + (0x0717,)))
 
     @property
     def n_components(self) -> int:
@@ -285,17 +472,34 @@ class SimulatedSensor:
         sim = self.sim_robot
         sim._alive("sensor read")
         if self._cache is None or self._cache[0] != sim._version:
-            self._cache = (sim._version, np.asarray(reading(sim.robot, self.sensor, sim._link_q())))
+            true = sim._true_sensor(self.name, self.sensor)
+            twist = None if isinstance(true, JointEncoders) else sim._link_twist()
+            if twist is None:
+                value = np.asarray(reading(sim.robot, true, sim._link_q()))
+            else:
+                value = _reading_at_pose(true, sim._pose())
+            self._cache = (sim._version, value)
         return self._cache[1]
 
     def read(self) -> np.ndarray:
-        """Absolute reading (SI) at the true deflected configuration plus N(0, σ²/2) noise, (m,)."""
+        """Absolute reading (SI) at the true deflected configuration plus N(0, σ²/2) noise, (m,)
+        (plus, when the rig has them, the baseline drift and a rare gross outlier)."""
         exact = self._exact()
         sd = self.sigma / math.sqrt(2.0)
         noise = self._rng.normal(0.0, sd, exact.shape) if sd > 0 else np.zeros(exact.shape)
         if isinstance(self.sensor, PoseTracker):
-            return np.asarray(_noisy_pose(exact, noise))
-        return exact + noise
+            out = np.asarray(_noisy_pose(exact, noise))
+        else:
+            out = exact + noise
+        sim = self.sim_robot
+        rate = sim._drift_rate(self.name, exact.shape[-1], self.sigma)
+        if rate is not None:
+            out = out + rate * sim.clock_s
+        if self._fx_rng is not None and self._fx_rng.random() < self._outliers[0]:
+            gross = self._fx_rng.normal(0.0, self._outliers[1], exact.shape)
+            sim._truth["outliers"].append((self.name, sim.clock_s, gross.tolist()))
+            out = out + gross
+        return out
 
     def differential(self, unloaded, loaded) -> np.ndarray:
         """Differential reading loaded − unloaded (see :func:`stiffbayes.mechanics.sensors.differential`)."""
@@ -309,6 +513,22 @@ class SimulatedSensor:
 def _noisy_pose(exact, noise):
     rot = matrix_from_rotvec(noise[3:]) @ matrix_from_rotvec(exact[3:])
     return jnp.concatenate([exact[:3] + noise[:3], rotvec_from_matrix(rot)])
+
+
+def _reading_at_pose(sensor, pose) -> np.ndarray:
+    """The absolute reading of a Cartesian sensor at a TCP pose (4x4), as ``reading`` does
+    from q (:mod:`stiffbayes.mechanics.sensors`: s = p + R r)."""
+    rot, p = pose[:3, :3], pose[:3, 3]
+    s = p + rot @ np.asarray(sensor.offset_tool)
+    if isinstance(sensor, PointTracker):
+        return s
+    if isinstance(sensor, PoseTracker):
+        return np.concatenate([s, np.asarray(rotvec_from_matrix(rot))])
+    if isinstance(sensor, WirePotentiometer):
+        return np.array([np.linalg.norm(s - np.asarray(sensor.anchor_base))])
+    if isinstance(sensor, DialGauge):
+        return np.array([s @ np.asarray(sensor.axis_base)])
+    raise ConfigurationError(f"argument 'sensor': unknown sensor type {type(sensor).__name__}")  # pragma: no cover
 
 
 def _vector(x, name, n) -> np.ndarray:
