@@ -429,5 +429,6 @@ def test_the_command_line_offers_every_option_with_the_api_defaults():
     text = parser().format_help()
     for opt in ("--plant-hz", "--finish-delay", "--steady-delay", "--time-scale", "--plant-kwargs", "--control-port"):
         assert opt in text
-    with pytest.raises(SystemExit):
-        config_from_args(["--plant-kwargs", "[1, 2]"])
+    for bad in (["--plant-kwargs", "[1, 2]"], ["--plant-hz", "0"], ["--finish-delay", "-1"], ["--version", "5.15"]):
+        with pytest.raises(SystemExit):
+            config_from_args(bad)

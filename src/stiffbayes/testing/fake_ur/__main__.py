@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 
@@ -25,6 +26,26 @@ def _floats(text: str) -> tuple:
         return tuple(float(x) for x in text.replace(",", " ").split())
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected numbers separated by commas, got {text!r}") from None
+
+
+def _positive(text: str) -> float:
+    try:
+        x = float(text)
+    except ValueError:
+        x = math.nan
+    if not x > 0 or math.isinf(x):
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
+    return x
+
+
+def _nonnegative(text: str) -> float:
+    try:
+        x = float(text)
+    except ValueError:
+        x = math.nan
+    if not x >= 0 or math.isinf(x):
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}")
+    return x
 
 
 def _json_object(text: str) -> dict:
@@ -62,12 +83,12 @@ def parser() -> argparse.ArgumentParser:
            "default FkPlant, the rigid UR5")
     a("--plant-kwargs", type=_json_object, default=_D.plant_kwargs, metavar="JSON",
       help="the plant's keyword arguments, a JSON object, e.g. '{\"k_true\": [...], \"seed\": 0}' (default {})")
-    a("--plant-hz", type=float, default=_D.plant_hz, metavar="HZ",
+    a("--plant-hz", type=_positive, default=_D.plant_hz, metavar="HZ",
       help="at most this many plant updates a second while the arm moves; the plant runs in its own "
            "process, the stream never waits for it (default %(default)g)")
     a("--version", type=_version, default=_D.version, metavar="MAJOR.MINOR.BUGFIX.BUILD",
       help="controller version reported; 5.x: e-Series, 3.x: CB3 (default " + ".".join(map(str, _D.version)) + ")")
-    a("--control-hz", type=float, default=_D.control_hz, metavar="HZ",
+    a("--control-hz", type=_positive, default=_D.control_hz, metavar="HZ",
       help="control cycle (default 500 for e-Series versions, 125 for CB3)")
     a("--initial-q", type=_floats, default=_D.initial_q, metavar="Q1,...,Q6",
       help="joint angles at start [rad] (default UR's home 0,-pi/2,pi/2,-pi/2,-pi/2,0)")
@@ -78,13 +99,13 @@ def parser() -> argparse.ArgumentParser:
       help="the JSON-lines control port for tests (default %(default)s)")
     a("--serial-number", default=_D.serial_number, help="the dashboard's 'get serial number' (default %(default)s)")
     a("--robot-model", default=_D.robot_model, help="the dashboard's 'get robot model' (default %(default)s)")
-    a("--steady-delay", type=float, default=_D.steady_delay, metavar="S",
+    a("--steady-delay", type=_nonnegative, default=_D.steady_delay, metavar="S",
       help="seconds at rest, the plant settled, before isSteady() is true (default %(default)g)")
-    a("--time-scale", type=float, default=_D.time_scale, metavar="X",
+    a("--time-scale", type=_positive, default=_D.time_scale, metavar="X",
       help="play motions this many times faster than real time (default %(default)g)")
-    a("--min-scaled-motion", dest="min_scaled_motion_s", type=float, default=_D.min_scaled_motion_s, metavar="S",
+    a("--min-scaled-motion", dest="min_scaled_motion_s", type=_positive, default=_D.min_scaled_motion_s, metavar="S",
       help="... but a sped-up motion lasts at least this long (default %(default)g)")
-    a("--finish-delay", dest="finish_delay_s", type=float, default=_D.finish_delay_s, metavar="S",
+    a("--finish-delay", dest="finish_delay_s", type=_nonnegative, default=_D.finish_delay_s, metavar="S",
       help="an ended async moveJ reports 'finished' this much later (default %(default)g)")
     return p
 

@@ -25,6 +25,7 @@ import importlib
 import math
 import multiprocessing
 import os
+import signal
 import threading
 import time
 import traceback
@@ -148,6 +149,7 @@ class PlantError(RuntimeError):
 def _plant_main(conn, spec, kwargs) -> None:
     """The plant process: build the plant, then answer ``pose`` and ``call`` requests in order."""
     os.dup2(2, 1)  # stdout is the controller process's READY line: keep the plant's prints off it
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # a Ctrl-C stops the controller, which stops the plant
     try:
         plant = make_plant(spec, kwargs)
     except BaseException:  # noqa: BLE001 - reported to the controller, which reports it to its starter
