@@ -89,3 +89,62 @@ def test_bad_input_in_process(tmp_path, capsys, monkeypatch, args, words):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and words in err[0], err
     assert list(tmp_path.iterdir()) == []
+
+
+# ------------------------------------------------------------ realistic simulator (issue 12)
+def _values(path):
+    arr = data.read_table(path).arrays()
+    return arr.value
+
+
+def test_simulate_realistic_and_single_effects_in_process(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    base = ["simulate", "ur5", "--stiffness", K, "--sigma", "1e-9", "--n", "3", "--seed", "2", "--load", "pull:40@1,0,0"]
+    for name, extra in (("ideal", []), ("real", ["--realistic"]), ("hd", ["--effects", "hd"]), ("hd2", ["--effects", "hd"])):
+        with pytest.raises(SystemExit) as info:
+            main([*base, *extra, "--out", f"{name}.csv"])
+        assert info.value.code in (0, None)
+    out = capsys.readouterr().out
+    assert "simulated effects: drift_per_s, fixture, harmonic_drive, hysteresis, links" in out
+    ideal, real, hd, hd2 = (_values(tmp_path / f"{n}.csv") for n in ("ideal", "real", "hd", "hd2"))
+    np.testing.assert_array_equal(hd, hd2)  # seeded
+    # the soft low-torque segment (K1 = 0.65 k) makes the arm more compliant than the ideal springs
+    assert np.linalg.norm(hd) > 1.1 * np.linalg.norm(ideal)
+    assert np.max(np.abs(real - ideal)) > 1e-6
+    toml = tmp_path / "sim.toml"
+    toml.write_text("[simulation]\nload_error_sd = 0.0\npull_bias = -0.1\n")
+    with pytest.raises(SystemExit):
+        main([*base, "--simulation", str(toml), "--out", "bias.csv"])
+    np.testing.assert_allclose(_values(tmp_path / "bias.csv"), 0.9 * ideal, rtol=0.01, atol=1e-9)
+
+
+@pytest.mark.parametrize(
+    "extra, toml, words",
+    [
+        (["--effects", "hd,backlash"], None, "--effects: unknown effect 'backlash'"),
+        ([], "[simulation]\nbacklash = 1\n", "unknown effect key 'backlash'"),
+        ([], "[simulation.fixture]\noffset_sd = -0.002\n", "key 'fixture.offset_sd' must be >= 0"),
+        ([], "[simulation.harmonic_drive]\nk1 = [2e5,2e5,2e5,2e5,2e5,2e5]\nk2 = [1e5,1e5,1e5,1e5,1e5,1e5]\n"
+             "k3 = [3e5,3e5,3e5,3e5,3e5,3e5]\nt1 = [1,1,1,1,1,1]\nt2 = [2,2,2,2,2,2]\n", "'harmonic_drive.k1' must be <= 'k2'"),
+    ],
+)
+def test_bad_effects_are_one_line_errors(tmp_path, capsys, monkeypatch, extra, toml, words):
+    monkeypatch.chdir(tmp_path)
+    if toml is not None:
+        (tmp_path / "sim.toml").write_text(toml)
+        extra = [*extra, "--simulation", "sim.toml"]
+    with pytest.raises(SystemExit) as info:
+        main(["simulate", "ur5", "--stiffness", K, "--n", "2", "--out", "d.csv", *extra])
+    assert info.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and words in err[0], err
+    assert not (tmp_path / "d.csv").exists()
+
+
+def test_simulate_realistic_subprocess(tmp_path):
+    out = tmp_path / "data.csv"
+    proc = _run(["simulate", "ur5", "--stiffness", K, "--sensor", "wire", "--design", "thesis", "--n", "3", "--realistic",
+                 "--out", str(out)], tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert "simulated effects" in proc.stdout
+    data.read_table(out)
