@@ -53,3 +53,20 @@ def test_demo_reaches_target(tmp_path, tmp_path_factory):
     assert 6 <= n <= 40
     html = (out / "report.html").read_text()
     assert html.count("data:image/png;base64,") >= 4
+
+
+def test_demo_realistic_runs_a_short_campaign(tmp_path, tmp_path_factory):
+    """``demo --realistic``: the same campaign on the realistic simulator (issue 12), 2 experiments."""
+    cache = tmp_path_factory.getbasetemp() / "jax-compilation-cache"
+    cache.mkdir(exist_ok=True)
+    env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(cache), "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0"}
+    out = tmp_path / "demo-out"
+    proc = subprocess.run(_cli() + ["demo", "--seed", "1", "--out", str(out), "--no-progress", "--realistic", "--max-experiments", "2"],
+                          env=env, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "realistic simulator: drift_per_s, fixture, harmonic_drive, hysteresis, links" in proc.stdout
+    assert "2 experiments, stopped: max_experiments" in proc.stdout
+    with CampaignStore(out / "store.db", create=False) as st:
+        sim = st.campaign()["config"]["simulation"]
+    assert set(sim["effects"]) >= {"harmonic_drive", "hysteresis", "links", "fixture"}
+    np.testing.assert_allclose(sim["effects"]["harmonic_drive"]["k2"], demo_config(1).simulation["k_true"])
