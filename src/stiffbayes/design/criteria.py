@@ -25,6 +25,12 @@ each draw with its own G_s; Σ is the covariance of all draws)
 - ``D`` (linearised EIG): ½ log det(I + R^{-1/2} G Σ Gᵀ R^{-1/2}) = ½ log det S_s, the
   mutual information of the linear-Gaussian model.
 - ``worst``: reduction of the largest variance, max_j Σ_jj − max_j Σ'_jj.
+- ``worst_rel``: the stopping rule's own quantity, smoothed: the reduction of
+  φ(Σ) = (1/β) log(1 + Σ_j (σ_j / s)^β), σ_j = sqrt(Σ_jj), s the sd of log k at which
+  the rule's relative half-width is met (asinh(target)/z, 0.0509 for ±10 % at 95 %;
+  :func:`target_log_sd`), β = 8: a log-sum-exp of the joints'
+  widths against the target, ≈ max_j log(σ_j/s) while a joint is wide, → 0 once all
+  meet it, so it spends experiments on the joint that blocks the stop.
 - ``eig``: nested Monte-Carlo expected information gain of the *nonlinear* model
   y = H exp(−θ) + ε (the reference the others are checked against; Ryan 2003):
   EIG ≈ (1/N) Σ_n [log p(y_n|θ_n) − log (1/M) Σ_m p(y_n|θ_m)] with N outer and M
@@ -66,6 +72,8 @@ __all__ = [
     "criterion_a",
     "criterion_d",
     "criterion_worst",
+    "criterion_worst_rel",
+    "target_log_sd",
     "criterion_eig",
     "criterion_task",
     "get_criterion",
@@ -74,7 +82,9 @@ __all__ = [
     "linear_gaussian_eig",
 ]
 
-_LINEAR_KINDS = ("A", "D", "worst", "task")
+_LINEAR_KINDS = ("A", "D", "worst", "worst_rel", "task")
+#: sharpness β of the smooth maximum of criterion "worst_rel"
+WORST_REL_BETA = 8.0
 #: default nested Monte-Carlo sizes of the ``eig`` criterion (outer N, inner M)
 EIG_OUTER, EIG_INNER = 256, 512
 
@@ -284,9 +294,10 @@ class _Context(eqx.Module):
     v_sig: jnp.ndarray
     v_q: jnp.ndarray
     w: jnp.ndarray
+    t2: jnp.ndarray  # (n,) target variances s_j² of criterion "worst_rel"
 
 
-def _context(kind: str, draws: np.ndarray, cov: np.ndarray, task_h=None) -> _Context:
+def _context(kind: str, draws: np.ndarray, cov: np.ndarray, task_h=None, target_sd=None) -> _Context:
     x = np.exp(-draws)
     sig_s = x[:, :, None] * cov[None] * x[:, None, :]
     if kind == "task":
@@ -295,7 +306,11 @@ def _context(kind: str, draws: np.ndarray, cov: np.ndarray, task_h=None) -> _Con
     else:
         q_s = x[:, :, None] * (cov @ cov)[None] * x[:, None, :]
     w = np.transpose(x[:, :, None] * cov[None], (1, 0, 2))
-    return _Context(x=jnp.asarray(x), cov=jnp.asarray(cov), v_sig=jnp.asarray(_pack(sig_s)), v_q=jnp.asarray(_pack(q_s)), w=jnp.asarray(w))
+    if target_sd is None:
+        target_sd = target_log_sd(0.10)
+    t2 = np.broadcast_to(np.asarray(target_sd, dtype=np.float64), (cov.shape[0],)) ** 2
+    return _Context(x=jnp.asarray(x), cov=jnp.asarray(cov), v_sig=jnp.asarray(_pack(sig_s)), v_q=jnp.asarray(_pack(q_s)), w=jnp.asarray(w),
+                    t2=jnp.asarray(t2))
 
 
 def _eval_h(kind: str, h, ctx: _Context):
@@ -321,6 +336,12 @@ def _eval_h(kind: str, h, ctx: _Context):
     if kind == "reduction":
         return jnp.mean(d, axis=0)
     var = jnp.diagonal(ctx.cov)
+    if kind == "worst_rel":  # φ(v) = (1/β) log(1 + Σ_j (v_j / s_j²)^{β/2})
+        def phi(v, axis):
+            z = 0.5 * WORST_REL_BETA * jnp.log(jnp.maximum(v, 1e-300) / ctx.t2.reshape((-1,) + (1,) * (v.ndim - axis - 1)))
+            return jax.nn.softplus(jax.scipy.special.logsumexp(z, axis=axis)) / WORST_REL_BETA
+
+        return phi(var, 0) - jnp.mean(phi(var[None, :, None] - d, 1), axis=0)
     per = jnp.max(var) - jnp.max(var[None, :, None] - d, axis=1)
     return jnp.mean(per, axis=0)
 
@@ -385,9 +406,9 @@ def _padded(qa: np.ndarray) -> jnp.ndarray:
     return jnp.asarray(pad_rows(qa, bucket(qa.shape[0])))
 
 
-def _linear(kind, draws, robot, sensors, q, loads, cov, batch_size, task_h=None):
+def _linear(kind, draws, robot, sensors, q, loads, cov, batch_size, task_h=None, target_sd=None):
     d, sens, _, qa, force, offset, c = _prepare(draws, robot, sensors, q, loads, cov)
-    ctx = _context(kind, d, c, task_h)
+    ctx = _context(kind, d, c, task_h, target_sd)
     return np.asarray(_linear_scores(kind, robot, sens, force, offset, _padded(qa), ctx, int(batch_size)))[: qa.shape[0]]
 
 
@@ -420,6 +441,35 @@ def criterion_worst(draws, robot, sensors, q, loads, *, cov=None, batch_size: in
     .. math:: \frac1S \sum_s \big(\max_j \Sigma_{jj} - \max_j \Sigma'_{s,jj}\big)
     """
     return _linear("worst", draws, robot, sensors, q, loads, cov, batch_size)
+
+
+def target_log_sd(target: float, prob: float = 0.95) -> float:
+    r"""sd of log k at which the equal-tailed interval's relative half-width is ``target``.
+
+    For log k ~ N(μ, σ²): (k_hi − k_lo) / (2 k_med) = sinh(z σ), z = Φ⁻¹((1 + p)/2), so
+    σ = asinh(target) / z (0.0509 for ±10 % at 95 %).
+    """
+    from scipy.stats import norm
+
+    if not (0 < float(target) and 0 < float(prob) < 1):
+        raise ConfigurationError(f"argument 'target'/'prob': need target > 0 and 0 < prob < 1, got {target!r}, {prob!r}")
+    return float(np.arcsinh(float(target)) / norm.ppf(0.5 * (1.0 + float(prob))))
+
+
+def criterion_worst_rel(draws, robot, sensors, q, loads, *, cov=None, target: float = 0.10, prob: float = 0.95, batch_size: int = 128):
+    r"""The stopping rule's criterion: reduction of the smooth worst relative width, shape (C, L).
+
+    .. math:: \varphi(\Sigma) = \frac1\beta \log\Big(1 + \sum_j \big(\Sigma_{jj} / s^2\big)^{\beta/2}\Big),
+              \qquad \text{score} = \varphi(\Sigma) - \frac1S \sum_s \varphi(\Sigma'_s)
+
+    with s = asinh(target) / z the sd of log k at which the equal-tailed ``prob``
+    interval is ±``target`` (:func:`target_log_sd`), β = 8
+    (:data:`WORST_REL_BETA`), Σ'_s the linearised posterior covariance after the
+    experiment at draw s. Every joint counts in φ as (σ_j/s)^β: the joint furthest
+    from the target dominates (the rule stops on the worst joint), joints already
+    inside it add almost nothing.
+    """
+    return _linear("worst_rel", draws, robot, sensors, q, loads, cov, batch_size, target_sd=target_log_sd(target, prob))
 
 
 def _task_matrix(robot, task) -> np.ndarray:
@@ -493,6 +543,7 @@ CRITERIA: dict[str, Callable] = {
     "D": criterion_d,
     "eig": criterion_eig,
     "worst": criterion_worst,
+    "worst_rel": criterion_worst_rel,
     "task": criterion_task,
 }
 

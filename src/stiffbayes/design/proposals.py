@@ -57,6 +57,7 @@ from stiffbayes.design.criteria import (  # noqa: F401  (re-exported through __a
     criterion_eig,
     criterion_task,
     criterion_worst,
+    criterion_worst_rel,
     design_matrices,
     get_criterion,
     linear_gaussian_eig,
@@ -148,14 +149,22 @@ class Proposal:
     load : the load case to apply
     load_index : its index in the rig's loads
     load_name : its name in the rig
-    score : criterion value (higher = better; units of the criterion)
-    criterion : "A" | "D" | "eig" | "worst" | "task"
+    score : criterion value (higher = better; units of the criterion; for "plan" the
+        experiments the plan gives this candidate)
+    criterion : "A" | "D" | "eig" | "worst" | "worst_rel" | "task" | "plan"
     why : a short text: which joints it informs most, and what the rig cannot excite
     variance_before : (n,) current Var(log k_j) (from the draws)
     variance_reduction : (n,) expected reduction of each Var(log k_j) (linearised)
     refined : whether gradient refinement improved on the best random candidate
     n_candidates : number of (pose) candidates scored
     unexcitable : joint indices (0-based) this rig cannot excite at all
+    plan_q : (m, n) poses of the plan's support (``plan=True``; else None), largest weight first
+    plan_load_index : (m,) their load indices
+    plan_weights : (m,) experiments the optimal approximate design puts on each
+        (:mod:`stiffbayes.design.optimal`; they sum to ``plan_n_remaining``): a natural
+        batch for load batches and routes
+    plan_n_remaining : N* of the experiments still needed (relaxed), under the current posterior
+    plan_gap : the duality gap of N* over the whole candidate pool
     """
 
     q: np.ndarray
@@ -170,6 +179,11 @@ class Proposal:
     refined: bool
     n_candidates: int
     unexcitable: tuple
+    plan_q: np.ndarray | None = None
+    plan_load_index: np.ndarray | None = None
+    plan_weights: np.ndarray | None = None
+    plan_n_remaining: float | None = None
+    plan_gap: float | None = None
 
     def to_dict(self) -> dict:
         """A JSON-ready dict (q in rad and deg)."""
@@ -189,6 +203,10 @@ class Proposal:
             "refined": bool(self.refined),
             "n_candidates": int(self.n_candidates),
             "unexcitable_joints": [int(j) + 1 for j in self.unexcitable],  # 1-based joint numbers
+            **({} if self.plan_q is None else {
+                "plan": {"q_rad": np.asarray(self.plan_q).tolist(), "load_index": [int(i) for i in self.plan_load_index],
+                         "weights": [float(w) for w in self.plan_weights], "n_remaining": float(self.plan_n_remaining),
+                         "gap": float(self.plan_gap)}}),
         }
 
 
@@ -241,7 +259,8 @@ def _refine_kernel(kind: str, robot, sensors: tuple, force, offset, ctx: _Contex
     return jax.vmap(one)(q0, load_idx, lo, hi)
 
 
-def refine_candidates(kind: str, draws, robot, sensors, q0, loads, load_index, envelope, *, cov=None, task=None, radius: float = 0.3, max_steps: int = 40):
+def refine_candidates(kind: str, draws, robot, sensors, q0, loads, load_index, envelope, *, cov=None, task=None, radius: float = 0.3, max_steps: int = 40,
+                      target_sd=None):
     r"""Gradient refinement of candidates (C, n) each with its load (C,), through the kinematics.
 
     Maximises the linearised criterion ``kind`` (``"eig"`` is refined through its
@@ -265,7 +284,7 @@ def refine_candidates(kind: str, draws, robot, sensors, q0, loads, load_index, e
     q0 = _candidates(q0, n)
     force, offset = _load_arrays(robot, loads)
     c = posterior_covariance(d, cov)
-    ctx = _context(lin_kind, d, c, _task_matrix(robot, task) if lin_kind == "task" else None)
+    ctx = _context(lin_kind, d, c, _task_matrix(robot, task) if lin_kind == "task" else None, target_sd)
     margin = float(envelope.joint_margin) + 1e-9
     lo = np.maximum(np.asarray(robot.lower) + margin, q0 - radius)
     hi = np.minimum(np.asarray(robot.upper) - margin, q0 + radius)
@@ -289,7 +308,7 @@ def _why(kind, score, var_before, red, unexcitable, load_name) -> str:
     """One line: the score, the (up to 3) joints whose Var(log k) shrinks most, the blind ones."""
     frac = np.where(var_before > 0, red / np.where(var_before > 0, var_before, 1.0), 0.0)
     order = [int(j) for j in np.argsort(-red) if red[j] > 0.01 * max(float(red.max()), 1e-300)][:3]
-    units = {"A": "", "D": " nats", "eig": " nats", "worst": "", "task": " m^2"}[kind]
+    units = {"A": "", "D": " nats", "eig": " nats", "worst": "", "worst_rel": "", "task": " m^2", "plan": " experiments"}[kind]
     parts = [f"criterion {kind} = {score:.4g}{units} with load {load_name!r}"]
     if order:
         parts.append("informs most " + ", ".join(f"joint {j + 1} (Var(log k) {var_before[j]:.3g} -> {var_before[j] - red[j]:.3g}, -{100 * frac[j]:.0f}%)" for j in order))
@@ -344,6 +363,9 @@ def next_experiment(
     candidates=None,
     batch_size: int = 128,
     eig_samples: tuple = (EIG_OUTER, EIG_INNER),
+    target: float = 0.10,
+    prob: float = 0.95,
+    plan: bool = False,
 ) -> Proposal:
     """Propose the next (pose, load) for a rig given the current posterior.
 
@@ -359,6 +381,13 @@ def next_experiment(
     candidates : (C, n) poses to use instead of random ones (those failing the
         envelope are dropped)
     eig_samples : (outer, inner) sizes of the nested MC of criterion "eig"
+    target, prob : the stopping rule (criterion "worst_rel" and ``plan``)
+    plan : plan the whole remaining campaign instead of one greedy step: the optimal
+        approximate design for the experiments still needed under the current
+        posterior (:func:`stiffbayes.design.optimal.plan_design`, pseudo-Bayesian over
+        ``n_draws`` draws); the proposal is its candidate of largest weight, and
+        ``plan_q``/``plan_load_index``/``plan_weights`` expose the plan (``criterion``
+        is then ignored and reported as "plan"; no refinement)
 
     Returns
     -------
@@ -384,19 +413,24 @@ def next_experiment(
             raise SafetyError("argument 'candidates': no candidate pose passes the safety envelope")
     loads = list(rig.loads)
     task = rig.task
+    if plan:
+        return _plan_proposal(draws, rig, q, cov, target=target, prob=prob, n_draws=n_draws, seed=seed)
+    tsd = None
+    if criterion == "worst_rel":
+        tsd = _criteria.target_log_sd(target, prob)
     if criterion == "task":
         _task_matrix(robot, task)  # refuse early without a task
     if criterion == "eig":
         scores = criterion_eig(draws, robot, rig.sensors, q, loads, n_outer=eig_samples[0], n_inner=eig_samples[1], seed=seed)
     else:
-        scores = _linear(criterion, sub, robot, rig.sensors, q, loads, cov, batch_size, _task_matrix(robot, task) if criterion == "task" else None)
+        scores = _linear(criterion, sub, robot, rig.sensors, q, loads, cov, batch_size, _task_matrix(robot, task) if criterion == "task" else None, tsd)
     flat = np.argsort(-scores, axis=None)
     best_c, best_l = np.unravel_index(flat[0], scores.shape)
     q_best, l_best, s_best, refined = q[best_c], int(best_l), float(scores[best_c, best_l]), False
     if refine and n_refine > 0:
         top = flat[: int(n_refine)]
         tc, tl = np.unravel_index(top, scores.shape)
-        q_ref, ok = refine_candidates(criterion, sub, robot, rig.sensors, q[tc], loads, tl, rig.envelope, cov=cov, task=task)
+        q_ref, ok = refine_candidates(criterion, sub, robot, rig.sensors, q[tc], loads, tl, rig.envelope, cov=cov, task=task, target_sd=tsd)
         if np.any(ok):
             idx = np.flatnonzero(ok)
             for i in idx:  # a few (≤ n_refine) re-scorings with the true criterion
@@ -404,7 +438,7 @@ def next_experiment(
                 if criterion == "eig":
                     s = float(criterion_eig(draws, robot, rig.sensors, qi, li, n_outer=eig_samples[0], n_inner=eig_samples[1], seed=seed)[0, 0])
                 else:
-                    s = float(_linear(criterion, sub, robot, rig.sensors, qi, li, cov, 1, _task_matrix(robot, task) if criterion == "task" else None)[0, 0])
+                    s = float(_linear(criterion, sub, robot, rig.sensors, qi, li, cov, 1, _task_matrix(robot, task) if criterion == "task" else None, tsd)[0, 0])
                 if s > s_best:
                     q_best, l_best, s_best, refined = q_ref[i], int(tl[i]), s, True
     mask, codes = pose_ok(robot, rig.envelope, q_best[None])
@@ -427,6 +461,38 @@ def next_experiment(
         refined=refined,
         n_candidates=int(q.shape[0]),
         unexcitable=unexc,
+    )
+
+
+def _plan_proposal(draws, rig, q, cov, *, target, prob, n_draws, seed) -> Proposal:
+    """The plan's next experiment (``next_experiment(..., plan=True)``)."""
+    from stiffbayes.design.optimal import plan_design
+
+    unexc = unexcitable_joints(rig)
+    joints = [j for j in range(rig.robot.n_joints) if j not in unexc]
+    loads = list(rig.loads)
+    n_loads = len(loads)
+    des, info = plan_design(draws, rig, q, target=target, prob=prob, joints=joints, n_draws=n_draws, seed=seed)
+    var_before = np.diag(cov).copy()
+    if des.support.size:
+        k = int(des.support[0])
+    else:  # the linearised posterior already meets the rule, the draws do not: the candidate
+        # that shrinks the variance of the joint furthest from it most (relative to its target)
+        j = max(joints, key=lambda i: var_before[i] / des.targets[i]) if joints else int(np.argmax(var_before))
+        post = np.linalg.inv(np.linalg.inv(cov)[None] + info)[:, j, j]
+        k = int(np.argmin(post))
+    c, l = divmod(k, n_loads)
+    sup = des.support
+    red = variance_reduction(draws[:: max(1, draws.shape[0] // int(n_draws))], rig.robot, rig.sensors, q[c][None], [loads[l]], cov=cov)[0, 0]
+    name = rig.load_names[l]
+    why = (f"plan: {des.n_experiments:.2f} experiments still needed (optimal approximate design over {q.shape[0]} poses x {n_loads} loads, "
+           f"duality gap {des.gap:.1e}), {sup.size} in its support; this one carries {des.u[k]:.2f} of them. "
+           + _why("plan", float(des.u[k]), var_before, red, unexc, name).split("; ", 1)[1])
+    return Proposal(
+        q=np.asarray(q[c], dtype=np.float64), load=loads[l], load_index=int(l), load_name=name, score=float(des.u[k]), criterion="plan",
+        why=why, variance_before=var_before, variance_reduction=red, refined=False, n_candidates=int(q.shape[0]), unexcitable=unexc,
+        plan_q=np.asarray(q[sup // n_loads], dtype=np.float64), plan_load_index=(sup % n_loads).astype(np.int64),
+        plan_weights=des.u[sup].copy(), plan_n_remaining=float(des.n_experiments), plan_gap=float(des.gap),
     )
 
 
