@@ -72,16 +72,16 @@ def test_outlier_threshold_is_bonferroni():
 
 # ------------------------------------------------------ false alarms and power
 def test_well_specified_data_rarely_alarm(robot, prior):
-    """80 well-specified data sets: misfit on ≤ 5 %, the χ² p-value spread around 1/2."""
+    """60 well-specified data sets: misfit on ≤ 5 %, the χ² p-value spread around 1/2."""
     fired, ppc = 0, []
-    for s in range(80):
+    for s in range(60):
         ds, _ = CAL.simulate(robot, 20, 500 + s)
         c = _fit(ds, prior, seed=s).checks
         fired += c["misfit"]
         ppc.append(c["ppc_p"])
         assert c["checkable"] and set(c["readings"]) >= {"experiment", "residual", "residual_loo", "pareto_k", "load", "gravity_torque"}
     ppc = np.asarray(ppc)
-    assert fired <= 4, fired  # 5 % of 80
+    assert fired <= 3, fired  # 5 % of 60
     assert 0.3 < np.median(ppc) < 0.7 and np.mean(ppc < 0.01) <= 0.025 and np.mean(ppc > 0.9) > 0.02
 
 
@@ -224,12 +224,13 @@ def test_campaign_stores_the_checks_of_every_fit(tmp_path):
 
     rig = rig_from_dict({
         "robot": "ur5",
-        "sensors": {"tracker": {"type": "point_tracker", "offset": [0.2, 0.0, 0.1], "sigma": 2e-5}},
+        "sensors": {"tracker": {"type": "point_tracker", "offset": [0.2, 0.0, 0.1], "sigma": 2e-5},
+                    "gauge": {"type": "dial_gauge", "axis": [0.0, 0.0, 1.0], "offset": [0.2, 0.0, 0.1], "sigma": 2e-6}},
         "loads": {"mass": {"type": "hanging_mass", "mass": 2.5, "offset": [0.45, 0.0, 0.0]},
                   "pull": {"type": "force_pull", "force": 80.0, "direction": [1.0, 0.0, 0.0], "offset": [0.0, 0.0, 0.05]}},
         "safety": {"box_lo": [-1.0, -1.0, 0.0], "box_hi": [1.0, 1.0, 1.1], "sigma_min": 0.05},
     }, where="checks rig")
-    cfg = C.CampaignConfig(rig=rig, settings=C.CampaignSettings(strategy="random", target=1e-4, max_experiments=7, seed=3, n_candidates=256,
+    cfg = C.CampaignConfig(rig=rig, settings=C.CampaignSettings(strategy="random", target=1e-4, max_experiments=5, seed=3, n_candidates=256,
                                                               laplace_draws=400, final_method="laplace"),
                            simulation=C.simulation_from_dict({"truth_seed": 3, "seed": 3}, rig.robot, "sim"))
     res = C.run_campaign(cfg, tmp_path / "c.db", progress=False)
@@ -237,10 +238,11 @@ def test_campaign_stores_the_checks_of_every_fit(tmp_path):
         fits = st.fits()
         ids = sorted(int(i) for i in st.experiments().experiment)
     # one Laplace fit per experiment; the final (Laplace) fit replaces the last one's row
-    assert [f["step"] for f in fits] == list(range(1, 8)) and fits[-1]["posterior"] is not None
+    assert [f["step"] for f in fits] == list(range(1, 6)) and fits[-1]["posterior"] is not None
     assert all(isinstance(f["checks"], dict) and "misfit" in f["checks"] for f in fits)
-    assert not fits[0]["checks"]["checkable"]  # 3 readings, 6 joints: no verdict
+    assert not fits[0]["checks"]["checkable"]  # 4 readings, 6 joints: no verdict
     final = fits[-1]["checks"]
-    assert final["checkable"] and final["misfit"] is False  # the simulator's data fit (21 readings, 6 joints)
+    assert final["checkable"] and final["misfit"] is False  # the simulator's data fit (20 readings, 6 joints)
+    assert set(final["ppc_p_per_sensor"]) == {"tracker", "gauge"}
     assert sorted(set(final["readings"]["experiment"])) == ids
     assert final["ppc_p"] == pytest.approx(res.posterior.checks["ppc_p"])

@@ -78,6 +78,7 @@ def test_nuts_fit_table_output(table, capsys):
     lines = stdout.splitlines()
     assert lines[0].startswith("method: nuts") and len([ln for ln in lines if ln.strip()[:1].isdigit()]) == 6
     assert "divergences: 0" in stdout
+    assert sum(ln.startswith(("model checks:", "MISFIT:")) for ln in lines) == 1
     code, s, _ = run(["summary", str(out), "--json"], capsys)
     doc = json.loads(s)
     assert all(j["r_hat"] < 1.01 for j in doc["joints"])
