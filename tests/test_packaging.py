@@ -37,6 +37,7 @@ LOCK = ROOT / "requirements" / "lock.txt"
 #: requirements without a ceiling, and why
 NO_CEILING = {
     "xarray": "calendar versions (YYYY.MM.N) mark no compatibility break to cap at",
+    "flatbuffers": "calendar versions (YY.MM.DD) mark no compatibility break to cap at",
     "setuptools": "build backend only; it keeps old setup.py/pyproject builds working across majors",
     "wheel": "build tool only",
 }

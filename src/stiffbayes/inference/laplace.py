@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
+from stiffbayes._traces import traced
 from stiffbayes.data.sidecar import _robot_ref
 from stiffbayes.data.table import load_dataset
 from stiffbayes.errors import ConfigurationError
@@ -39,6 +40,7 @@ from stiffbayes.inference.potential import (
     _tools_key,
 )
 from stiffbayes.inference.priors import Prior, prior_from_meta
+from stiffbayes.kinematics._native import TARGET as _NATIVE_TARGET
 
 __all__ = ["LaplaceState", "laplace_fit", "laplace_start", "laplace_update", "PSIS_KHAT_MAX", "PSIS_SPREAD"]
 
@@ -108,7 +110,6 @@ def _laplace_core(tools_key, num_draws, max_steps, importance):
 
     spread = PSIS_SPREAD if importance else 1.0
 
-    @jax.jit
     def core(design, prior, u0, rng):
         fn = lambda u, _: potential(design, prior, u)
         sol = optx.minimise(fn, optx.BFGS(rtol=1e-10, atol=1e-10), u0, max_steps=max_steps, throw=False)
@@ -130,7 +131,8 @@ def _laplace_core(tools_key, num_draws, max_steps, importance):
             log_w = -(jax.vmap(lambda v: potential(design, prior, v))(draws_u) - pe) + 0.5 * jnp.sum(z * z, axis=1)
         return u, cov, draws, ok, sol.stats["num_steps"], pe, log_w
 
-    return core
+    # traced once per machine and version (stiffbayes._traces), compiled once (the XLA cache)
+    return traced("laplace", core, static=(tools_key, num_draws, max_steps, importance, spread), custom_calls=(_NATIVE_TARGET,))
 
 
 def laplace_fit(design: Design, prior: Prior, *, num_draws: int = 4000, seed: int = 0, u0=None, max_steps: int = 256,

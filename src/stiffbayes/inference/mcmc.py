@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 from numpyro.infer import MCMC, NUTS
 
+from stiffbayes._traces import traced
 from stiffbayes.errors import ConfigurationError
 from stiffbayes.inference.laplace import laplace_fit
 from stiffbayes.inference.potential import (
@@ -31,6 +32,7 @@ from stiffbayes.inference.potential import (
     _model_info,
     _tools_key,
 )
+from stiffbayes.kinematics._native import TARGET as _NATIVE_TARGET
 
 
 # ------------------------------------------------------------------------ NUTS
@@ -70,7 +72,10 @@ def _nuts_runner(tools_key, num_samples, num_warmup, dense_mass, target_accept_p
         z, div, steps = jax.tree_util.tree_map(lambda a: a[num_warmup:], (z, div, steps))
         return z, div, steps, state.adapt_state.step_size
 
-    return jax.jit(jax.vmap(one, in_axes=(None, None, 0, 0)))
+    # traced once per machine and version (stiffbayes._traces), compiled once (the XLA cache)
+    return traced("nuts", jax.vmap(one, in_axes=(None, None, 0, 0)),
+                  static=(tools_key, num_samples, num_warmup, dense_mass, target_accept_prob, max_tree_depth),
+                  custom_calls=(_NATIVE_TARGET,))
 
 
 def _nuts(design, prior, cfg, num_chains, num_samples, num_warmup, seed, progress, *, chain_method="vectorized",

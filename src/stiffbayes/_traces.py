@@ -1,0 +1,147 @@
+"""Traced programs kept on disk: a second run skips Python tracing as well as compilation.
+
+JAX's persistent cache (:mod:`stiffbayes._cache`) keeps compiled executables, but every
+process still *traces* each function again before it can look one up: for the NUTS
+driver or the Laplace optimiser that is seconds of Python, more than the sampling
+itself. :func:`traced` wraps a jittable function so that its trace is exported once
+(``jax.export``: StableHLO, serialised) and later processes deserialise it instead of
+tracing; the executable then comes from the compilation cache as usual.
+
+Keyed so that nothing stale is ever loaded: the file name hashes the function's name and
+static options, the structure, shapes and dtypes of its arguments, the versions of jax,
+jaxlib, numpyro, optimistix, equinox and lineax, whether the compiled kinematics kernel
+is on, and the bytes of every ``.py`` file of this package (a changed line of stiffbayes
+is a different key). The traces live beside the executables, in ``_cache.cache_dir()``,
+under ``traces/``; ``STIFFBAYES_CACHE=0`` keeps them in memory only. Every call goes
+through the exported program, cache on or off, so results are bit-identical either way.
+
+Why not :func:`jax.jit` alone: it keeps traces only in memory. Why our own wrapper and not a
+library: JAX ships the serialisation (``jax.export``) but no on-disk trace cache.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import threading
+from pathlib import Path
+from typing import Callable
+
+__all__ = ["traced", "source_fingerprint"]
+
+_lock = threading.Lock()
+_memory: dict[str, object] = {}
+_fingerprint: str | None = None
+_DISTS = ("jax", "jaxlib", "numpyro", "optimistix", "equinox", "lineax", "stiffbayes")
+
+
+def source_fingerprint() -> str:
+    """Hash of this package's Python sources, the traced libraries' versions and the kernel switch."""
+    global _fingerprint
+    if _fingerprint is None:
+        from importlib.metadata import PackageNotFoundError, version
+
+        h = hashlib.sha256()
+        for dist in _DISTS:
+            try:
+                h.update(f"{dist}={version(dist)};".encode())
+            except PackageNotFoundError:
+                h.update(f"{dist}=none;".encode())
+        h.update(f"native={os.environ.get('STIFFBAYES_NATIVE', '1')};".encode())
+        root = Path(__file__).resolve().parent
+        for path in sorted(root.rglob("*.py")):
+            h.update(str(path.relative_to(root)).encode())
+            h.update(path.read_bytes())
+        _fingerprint = h.hexdigest()
+    return _fingerprint
+
+
+def _key(name: str, static, treedef, avals) -> str:
+    h = hashlib.sha256()
+    h.update(source_fingerprint().encode())
+    h.update(name.encode())
+    h.update(repr(static).encode())
+    h.update(str(treedef).encode())
+    h.update(repr(avals).encode())
+    return h.hexdigest()[:40]
+
+
+def _folder() -> Path | None:
+    from stiffbayes import _cache
+
+    if not _cache.cache_enabled():
+        return None
+    return _cache.cache_dir() / "traces"
+
+
+def _load(path: Path):
+    import jax
+
+    try:
+        return jax.export.deserialize(bytearray(path.read_bytes()))
+    except Exception:  # noqa: BLE001 - a damaged or foreign file is traced again, never trusted
+        return None
+
+
+def _store(path: Path, exported) -> None:
+    from stiffbayes import _cache
+
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        tmp.write_bytes(exported.serialize())
+        os.replace(tmp, path)
+    except OSError as exc:
+        _cache._warn_once(f"the compilation cache could not be written ({exc.strerror or exc}); going on without it")
+
+
+def traced(name: str, fn: Callable, *, static=(), custom_calls: tuple[str, ...] = ()) -> Callable:
+    """``fn`` (jittable, arrays in, a tuple/list/dict of arrays out) with its trace cached.
+
+    Parameters
+    ----------
+    name : a stable, unique name of the function (part of the key)
+    fn : the function; its arguments are pytrees of arrays (equinox modules, NamedTuples);
+        its result must be built of tuples, lists, dicts and arrays (what ``jax.export``
+        serialises)
+    static : the options ``fn`` closes over (hashable, part of the key)
+    custom_calls : FFI targets the trace may contain (stiffbayes's own kernel), allowed
+        through ``jax.export``'s safety check
+    """
+
+    keys: set[str] = set()
+
+    def call(*args):
+        import jax
+        import jax.numpy as jnp
+
+        leaves, treedef = jax.tree_util.tree_flatten(args)
+        leaves = [jnp.asarray(x) for x in leaves]
+        avals = tuple((tuple(x.shape), str(x.dtype)) for x in leaves)
+        key = _key(name, static, treedef, avals)
+        exp = _memory.get(key)
+        if exp is None:
+            with _lock:
+                exp = _memory.get(key)
+                if exp is None:
+                    folder = _folder()
+                    path = None if folder is None else folder / f"{name}-{key}.exported"
+                    if path is not None and path.is_file():
+                        exp = _load(path)
+                    if exp is None:
+                        def flat(*xs):
+                            return fn(*jax.tree_util.tree_unflatten(treedef, list(xs)))
+
+                        checks = [jax.export.DisabledSafetyCheck.custom_call(t) for t in custom_calls]
+                        exp = jax.export.export(jax.jit(flat), disabled_checks=checks)(
+                            *[jax.ShapeDtypeStruct(x.shape, x.dtype) for x in leaves])
+                        if path is not None:
+                            _store(path, exp)
+                    _memory[key] = exp
+        keys.add(key)
+        return exp.call(*leaves)
+
+    call.__name__ = name
+    call.__wrapped__ = fn
+    call._cache_size = lambda: len(keys)  # distinct traced signatures (as jax.jit's _cache_size)
+    return call
