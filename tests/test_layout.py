@@ -15,7 +15,7 @@ import pytest
 SRC = Path(__file__).resolve().parents[1] / "src" / "stiffbayes"
 
 #: private helpers every stage may use; they import nothing of the package but each other
-CORE = {"errors", "_io", "_validate", "_cache", "_buckets"}
+CORE = {"errors", "_io", "_validate", "_cache", "_buckets", "_traces"}
 
 #: stage -> the stages it may import, in the order of the pipeline (README "Layout")
 ALLOWED: dict[str, set[str]] = {
