@@ -4,8 +4,21 @@ import numpy as np
 import pytest
 
 import stiffbayes as sb
+from stiffbayes.campaign.config import (
+    campaign_config_from_dict,
+    demo_config,
+    simulation_from_dict,
+)
 from stiffbayes.hardware.sim import SimulatedRobot, SimulatedSensor
-from stiffbayes.mechanics.elastostatics import deflection_exact, deflection_linear
+from stiffbayes.hardware.sim_effects import ARCMIN, realistic_effects
+from stiffbayes.mechanics.elastostatics import (
+    deflection_exact,
+    deflection_linear,
+    gravity_torques,
+    joint_torques,
+)
+from stiffbayes.mechanics.joints import HarmonicDrive, hd_differential
+from stiffbayes.mechanics.links import UR5_TUBES, link_tcp_displacement
 from stiffbayes.mechanics.loads import THESIS_LOAD, ForcePull, HangingMass, wrench_base
 from stiffbayes.mechanics.sensors import (
     JointEncoders,
@@ -14,6 +27,7 @@ from stiffbayes.mechanics.sensors import (
     WirePotentiometer,
     design_matrix,
     differential,
+    reading,
 )
 
 K = np.array([1.0e5, 1.0e5, 5.0e4, 1.0e4, 1.0e4, 1.0e4])
@@ -125,12 +139,6 @@ def test_refusals(robot):
 
 
 # ------------------------------------------------------------ non-ideal effects (issue 12)
-from stiffbayes.campaign.config import campaign_config_from_dict, demo_config, simulation_from_dict  # noqa: E402
-from stiffbayes.hardware.sim_effects import ARCMIN, realistic_effects  # noqa: E402
-from stiffbayes.mechanics.elastostatics import gravity_torques, joint_torques  # noqa: E402
-from stiffbayes.mechanics.joints import HarmonicDrive, hd_differential  # noqa: E402
-from stiffbayes.mechanics.links import UR5_TUBES, link_tcp_displacement  # noqa: E402
-from stiffbayes.mechanics.sensors import reading  # noqa: E402
 
 PULL_X = ForcePull(40.0, [1.0, 0.0, 0.0], [0.0, 0.0, 0.05])
 PULL_MX = ForcePull(40.0, [-1.0, 0.0, 0.0], [0.0, 0.0, 0.05])

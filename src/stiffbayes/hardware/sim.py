@@ -52,20 +52,20 @@ import jax.numpy as jnp
 import numpy as np
 
 from stiffbayes.errors import ConfigurationError, HardwareError, SafetyError
+from stiffbayes.hardware.sim_effects import effects_from_dict
 from stiffbayes.kinematics.chain import fk
 from stiffbayes.kinematics.robot import Robot
 from stiffbayes.mechanics.elastostatics import deflection_exact
 from stiffbayes.mechanics.loads import ForcePull, HangingMass, wrench_base
-from stiffbayes.hardware.sim_effects import effects_from_dict
 from stiffbayes.mechanics.sensors import (
     DialGauge,
     JointEncoders,
     PointTracker,
     PoseTracker,
     Sensor,
+    WirePotentiometer,
     differential,
     matrix_from_rotvec,
-    WirePotentiometer,
     reading,
     rotvec_from_matrix,
 )
