@@ -246,3 +246,26 @@ def test_campaign_stores_the_checks_of_every_fit(tmp_path):
     assert set(final["ppc_p_per_sensor"]) == {"tracker", "gauge"}
     assert sorted(set(final["readings"]["experiment"])) == ids
     assert final["ppc_p"] == pytest.approx(res.posterior.checks["ppc_p"])
+
+
+@pytest.mark.slow
+def test_checks_of_the_exact_forward_model():
+    """forward="exact": the means of at most EXACT_DRAWS draws through the exact equilibrium, PSIS residuals."""
+    from stiffbayes.data.examples import example_info, example_table_path
+    from stiffbayes.data.table import read_table
+    from stiffbayes.inference.fits import dataset_check_context
+    from stiffbayes.inference.model import design_from_dataset
+    from stiffbayes.inference.potential import _Config
+    from stiffbayes.inference.priors import prior_from_meta
+
+    ds = read_table(example_table_path("thesis_like"))
+    prior = prior_from_meta(ds.meta)
+    design = design_from_dataset(ds, prior, forward="exact")
+    k_true = np.asarray(example_info()["k_true_Nm_per_rad"])
+    lk = np.log(k_true) + 0.01 * np.random.default_rng(0).standard_normal((1, 600, 6))
+    c = CK.model_checks(design, {"log_k": lk}, _Config("normal", "exact"), prior=prior, **dataset_check_context(ds))
+    assert c["n_draws"] == CK.EXACT_DRAWS and c["loo_residuals"] == "psis"
+    assert c["checkable"] and not c["misfit"] and 0.05 < c["ppc_p"] <= 1
+    # draws of a robot twice as stiff do not fit the readings
+    lk_bad = lk + np.log(2.0)
+    assert CK.model_checks(design, {"log_k": lk_bad}, _Config("normal", "exact"), prior=prior, **dataset_check_context(ds))["misfit"]
