@@ -44,6 +44,7 @@ named, and with none the numbers are the ideal simulator's bit for bit)
 
 from __future__ import annotations
 
+import copy
 import math
 import zlib
 
@@ -211,7 +212,7 @@ class SimulatedRobot:
         the true ``load_offsets`` per load label, the ``load_factors`` (label, 1 + ε) per
         application, the ``drift_per_s`` rates per sensor name, the ``outliers`` (sensor
         name, clock, size) and the current lost-motion offset ``lost_motion`` [rad]."""
-        t = {k: v for k, v in self._truth.items() if k != "sensors"}
+        t = copy.deepcopy({k: v for k, v in self._truth.items() if k != "sensors"})
         t["sensors"] = {nm: {k: v for k, v in rec.items() if k != "model"} for nm, rec in self._truth["sensors"].items()}
         t["k_true"] = self.__k_true.tolist()
         t["lost_motion"] = self._u.tolist()

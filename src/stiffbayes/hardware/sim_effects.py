@@ -10,7 +10,7 @@ key                     meaning
 ``harmonic_drive``      table ``k1, k2, k3`` [Nm/rad], ``t1, t2`` [Nm], optional ``width`` [Nm]
                         (lists of n), or ``true`` for the realistic curve around ``k_true``:
                         the joints follow :func:`stiffbayes.mechanics.joints.hd_deflection`
-``hysteresis``          table ``band`` [rad], ``torque`` [Nm] (lists of n), or ``true``: a
+``hysteresis``          table ``band`` [rad], ``torque`` [Nm, default 1] (lists of n), or ``true``: a
                         lost-motion band per joint (:func:`stiffbayes.mechanics.joints.play_step`)
 ``links``               list of tables ``{joint = j, outer_d, inner_d, length, e, nu}`` (an
                         Euler–Bernoulli tube carried by joint j) or ``{joint = j, compliance =
