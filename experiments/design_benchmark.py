@@ -11,7 +11,24 @@ its store, safety layer and simulated robot) per strategy:
 - ``thesis``: the thesis's protocol (seed 000 §5.2: θ1 = 0, wrist at 45°, dexterity
   zones, one hanging mass) with the rig's closest load;
 - ``oracle``: greedy criterion A linearised at the *true* stiffness (a reference the
-  adaptive design cannot beat by much).
+  adaptive design cannot beat by much);
+- ``adaptive-worst_rel``: the greedy step with the stopping rule's own criterion
+  (smooth worst relative width, :func:`stiffbayes.design.criteria.criterion_worst_rel`);
+- ``plan``: after every reading the optimal approximate design of the experiments still
+  needed under the current posterior (:mod:`stiffbayes.design.optimal`), its
+  largest-weight candidate measured next.
+
+Beside the counts, each replicate reports **the limit**: N* of the optimal approximate
+design (:func:`stiffbayes.design.optimal.design_limit`) over the replicate's own
+candidate pool × the rig's loads, at the *true* stiffness with the campaign's prior —
+the fewest experiments any design drawing from that pool could need (relaxed to real
+counts; its duality gap is recorded); and each strategy's ratio n / limit, and whether
+the final 95 % intervals cover the truth (per joint; the binomial band of the
+coverage is reported beside it).
+
+Rigs (``--rigs``, comma-separated): ``demo`` (below) and rig TOML files, e.g.
+``examples/rig_ur10_pose.toml`` (a UR10 with a 6-DoF pose tracker, 6-9 kg masses and
+150 N pulls).
 
 Each replicate draws the true stiffness from the prior, log k ~ N(log k_nominal,
 prior_sd²) (default prior_sd = 0.5, the campaign's prior too), on the rig of
@@ -23,9 +40,11 @@ counts as +inf in the median), and the final log-k RMSE against the truth.
 
 Targets: median(adaptive) ≤ 0.5 × median(random) and ≤ 1.2 × median(oracle).
 
-Writes ``experiments/results/design_benchmark.json`` and ``design_benchmark.png``.
+Writes ``experiments/results/design_benchmark.json`` and ``design_benchmark.png`` (one
+row of panels per rig).
 
-    python experiments/design_benchmark.py --replicates 20
+    python experiments/design_benchmark.py --replicates 20 --rigs demo,examples/rig_ur10_pose.toml \
+        --strategies adaptive-A,oracle,adaptive-worst_rel,plan
 
 ``--time-demo`` instead times ``stiffbayes demo`` (a fresh process, compilation
 included; target: under 3 minutes on the 2-core CPU) and writes
@@ -48,7 +67,7 @@ import numpy as np
 
 import stiffbayes  # noqa: F401  (float64)
 from stiffbayes.campaign import loop as C
-from stiffbayes.campaign.rig import rig_from_dict
+from stiffbayes.campaign.rig import load_rig, rig_from_dict
 from stiffbayes.inference.priors import Prior
 
 STRATEGIES = {
@@ -58,6 +77,8 @@ STRATEGIES = {
     "offline": dict(strategy="offline"),
     "thesis": dict(strategy="thesis"),
     "oracle": dict(strategy="oracle", criterion="A"),
+    "adaptive-worst_rel": dict(strategy="adaptive", criterion="worst_rel"),
+    "plan": dict(strategy="plan"),
 }
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -80,8 +101,13 @@ def run_one(rig, prior, name: str, rep: int, args, workdir: Path) -> dict:
             p.unlink()
     mean_log_k = res.posterior.log_k_draws().mean(axis=0)
     n_target = res.experiments_to_target()
+    fs = res.summary()
+    k_true = np.exp(log_k_true)
+    covered = [bool(fs["ci_low"].iloc[j] <= k_true[j] <= fs["ci_high"].iloc[j]) for j in res.identifiable]
     return {
+        "rig": rig.name,
         "strategy": name,
+        "covered": covered,
         "replicate": rep,
         "experiments_to_target": n_target,
         "n_experiments": res.n_experiments,
@@ -97,6 +123,23 @@ def run_one(rig, prior, name: str, rep: int, args, workdir: Path) -> dict:
     }
 
 
+def limit_one(rig, prior, rep: int, args) -> dict:
+    """The limit of replicate ``rep``: N* over its candidate pool at the true stiffness."""
+    from stiffbayes.campaign.routes import candidate_pool, home_pose
+    from stiffbayes.design.optimal import design_limit
+    from stiffbayes.design.proposals import unexcitable_joints
+
+    rng = np.random.default_rng(np.random.SeedSequence([args.seed, rep]))
+    log_k_true = rng.normal(np.asarray(prior.log_k_mean), np.asarray(prior.log_k_sd))
+    home = home_pose(rig.robot, rig.envelope, None)
+    pool = candidate_pool(rig.robot, rig.envelope, home, args.n_candidates, seed=rep)  # the campaign's pool (seed = replicate)
+    t0 = time.perf_counter()
+    joints = [j for j in range(rig.robot.n_joints) if j not in unexcitable_joints(rig)]
+    d = design_limit(rig, pool, log_k_true, prior, target=args.target, joints=joints)
+    return {"rig": rig.name, "replicate": rep, "limit": d.n_experiments, "limit_ceil": int(math.ceil(d.n_experiments - 1e-9)), "gap": d.gap,
+            "support": int(d.support.size), "max_sensitivity": d.max_sensitivity, "wall_s": time.perf_counter() - t0}
+
+
 def _first_below(hist_n, hist, target):
     """First experiment count at which every column of ``hist`` is <= target (None: never)."""
     ok = np.all(np.asarray(hist) <= target, axis=1)
@@ -108,20 +151,31 @@ def _median_censored(values, cap) -> float:
     return float(np.median(v))
 
 
-def summarise(rows, args) -> dict:
+def summarise(rows, limits, args) -> dict:
+    from scipy.stats import binom
+
     out = {}
+    lim = {r["replicate"]: r["limit"] for r in limits}
     for name in STRATEGIES:
         rs = [r for r in rows if r["strategy"] == name]
         if not rs:
             continue
         n = [r["experiments_to_target"] for r in rs]
         reached = [x for x in n if x is not None]
+        ratios = [math.inf if r["experiments_to_target"] is None else r["experiments_to_target"] / lim[r["replicate"]] for r in rs if r["replicate"] in lim]
+        cov = [c for r in rs for c in r["covered"]]
+        band = (binom.ppf(0.025, len(cov), 0.95) / len(cov), binom.ppf(0.975, len(cov), 0.95) / len(cov)) if cov else (None, None)
         out[name] = {
             "replicates": len(rs),
             "reached_target": len(reached),
             "median_experiments_to_target": _median_censored(n, args.max_experiments),
             "median_experiments_to_target_joints_2_to_n": _median_censored([r["experiments_to_target_joints_2_to_n"] for r in rs], args.max_experiments),
             "mean_experiments_if_reached": float(np.mean(reached)) if reached else None,
+            "median_ratio_to_limit": float(np.median(ratios)) if ratios else None,
+            "ratio_of_medians": (_median_censored(n, args.max_experiments) / float(np.median(list(lim.values())))) if lim else None,
+            "coverage": float(np.mean(cov)) if cov else None,
+            "coverage_band_95": list(band),
+            "coverage_inside_band": None if not cov else bool(band[0] <= np.mean(cov) <= band[1]),
             "median_rmse_log_k": float(np.median([r["rmse_log_k"] for r in rs])),
             "mean_rmse_log_k": float(np.mean([r["rmse_log_k"] for r in rs])),
             "median_wall_s": float(np.median([r["wall_s"] for r in rs])),
@@ -137,47 +191,55 @@ def _ratio(a, b):
     return a / b
 
 
-def figure(rows, summary, args, path: Path) -> None:
+def figure(per_rig, args, path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(12, 4.6), layout="constrained")
-    ax1, ax2 = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
-    names = [n for n in STRATEGIES if n in summary]
+    fig = Figure(figsize=(12, 4.4 * len(per_rig)), layout="constrained")
     cap = args.max_experiments
     rng = np.random.default_rng(0)
-    for i, name in enumerate(names):
-        n = np.array([cap + 3 if r["experiments_to_target"] is None else r["experiments_to_target"] for r in rows if r["strategy"] == name], float)
-        ax1.scatter(i + rng.uniform(-0.18, 0.18, n.size), n, s=14, alpha=0.7)
-        med = summary[name]["median_experiments_to_target"]
-        ax1.hlines(min(med, cap + 3), i - 0.3, i + 0.3, color="k", lw=2)
-    ax1.axhline(cap, color="grey", ls=":", lw=1)
-    ax1.text(len(names) - 0.5, cap + 3, "never (censored)", fontsize=8, ha="right", va="bottom")
-    ax1.set_xticks(range(len(names)), names, rotation=20)
-    ax1.set_ylabel(f"experiments until every joint is ±{100 * args.target:g}%")
-    ax1.set_title(f"{summary[names[0]]['replicates']} replicates per strategy (bar: median)", fontsize=10)
-    for name in names:
-        rs = [r for r in rows if r["strategy"] == name]
+    for k, (rig_name, doc) in enumerate(per_rig.items()):
+        rows, summary, limits = doc["rows"], doc["summary"], doc["limits"]
+        lim = {r["replicate"]: r["limit"] for r in limits}
+        ax1, ax2 = fig.add_subplot(len(per_rig), 2, 2 * k + 1), fig.add_subplot(len(per_rig), 2, 2 * k + 2)
+        names = [n for n in STRATEGIES if n in summary]
+        for i, name in enumerate(names):
+            n = np.array([cap + 3 if r["experiments_to_target"] is None else r["experiments_to_target"] for r in rows if r["strategy"] == name], float)
+            ax1.scatter(i + rng.uniform(-0.18, 0.18, n.size), n, s=14, alpha=0.7)
+            med = summary[name]["median_experiments_to_target"]
+            ax1.hlines(min(med, cap + 3), i - 0.3, i + 0.3, color="k", lw=2)
+            ratio = summary[name]["median_ratio_to_limit"]
+            ax1.text(i, min(med, cap + 3), f" {med:g} ({ratio:.2f}x)" if ratio is not None and math.isfinite(ratio) else f" {med:g}",
+                     fontsize=7, va="bottom")
+        if lim:
+            lv = np.array(list(lim.values()))
+            ax1.axhspan(np.quantile(lv, 0.25), np.quantile(lv, 0.75), color="tab:green", alpha=0.15)
+            ax1.axhline(np.median(lv), color="tab:green", lw=1.5, label=f"limit N* at the true k (median {np.median(lv):.1f})")
+            ax1.legend(fontsize=7, loc="upper left")
+        ax1.set_xticks(range(len(names)), names, rotation=20)
+        ax1.set_ylabel(f"experiments until every joint is ±{100 * args.target:g}%")
+        ax1.set_title(f"{rig_name}: {summary[names[0]]['replicates']} replicates per strategy (bar: median; (ratio): median n / limit)", fontsize=9)
         grid = np.arange(1, cap + 1)
-        curves = []
-        for r in rs:
-            hn, hh = np.asarray(r["history_n"]), np.asarray(r["history_max_halfwidth"])
-            c = np.interp(grid, hn, hh, right=np.nan)
-            c[grid > hn.max()] = hh[-1] if r["experiments_to_target"] is not None else np.nan
-            curves.append(c)
-        with np.errstate(all="ignore"):
+        for name in names:
+            curves = []
+            for r in (r for r in rows if r["strategy"] == name):
+                hn, hh = np.asarray(r["history_n"]), np.asarray(r["history_max_halfwidth"])
+                c = np.interp(grid, hn, hh, right=np.nan)
+                c[grid > hn.max()] = hh[-1] if r["experiments_to_target"] is not None else np.nan
+                curves.append(c)
             import warnings
 
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", RuntimeWarning)
                 ax2.plot(grid, 100 * np.nanmedian(np.array(curves), axis=0), label=name)
-    ax2.axhline(100 * args.target, color="k", ls="--", lw=1)
-    ax2.set_yscale("log")
-    ax2.set_xlabel("measured experiments")
-    ax2.set_ylabel("widest joint's half-width [%] (median over replicates)")
-    ax2.legend(fontsize=8)
+        ax2.axhline(100 * args.target, color="k", ls="--", lw=1)
+        ax2.set_yscale("log")
+        ax2.set_xlim(0, min(cap, 3 * max(1.0, max((s["median_experiments_to_target"] for s in summary.values() if math.isfinite(s["median_experiments_to_target"])), default=cap))))
+        ax2.set_xlabel("measured experiments")
+        ax2.set_ylabel("widest joint's half-width [%] (median)")
+        ax2.legend(fontsize=8)
     fig.savefig(path, dpi=110)
 
 
@@ -218,59 +280,90 @@ def main(argv=None) -> int:
     ap.add_argument("--n-candidates", type=int, default=1024)
     ap.add_argument("--laplace-draws", type=int, default=1000)
     ap.add_argument("--strategies", default=",".join(STRATEGIES))
+    ap.add_argument("--rep-start", type=int, default=0, help="first replicate (to split a run over processes)")
+    ap.add_argument("--merge", default="", help="comma-separated design_benchmark.json files of separate runs: summarise them together")
+    ap.add_argument("--rigs", default="demo", help="comma-separated: 'demo' and/or rig TOML paths (e.g. examples/rig_ur10_pose.toml)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=RESULTS)
     ap.add_argument("--time-demo", action="store_true", help="only time `stiffbayes demo` (writes demo_timing.json)")
     args = ap.parse_args(argv)
     if args.time_demo:
         return time_demo(args)
+    if args.merge:
+        rows, limits, rig_names = [], [], []
+        for f in args.merge.split(","):
+            d = json.loads(Path(f).read_text())
+            rows += d["rows"]
+            limits += [lim for v in d["rigs"].values() for lim in v["limits"]]
+            rig_names += [k for k in d["rigs"] if k not in rig_names]
+        args.replicates = len({(r["rig"], r["replicate"]) for r in limits})
+        args.out.mkdir(parents=True, exist_ok=True)
+        return report(rows, limits, rig_names, args, time.perf_counter())
     names = [s.strip() for s in args.strategies.split(",") if s.strip()]
     unknown = [s for s in names if s not in STRATEGIES]
     if unknown:
         ap.error(f"unknown strategy {unknown[0]!r} (known: {', '.join(STRATEGIES)})")
-    rig = rig_from_dict(C.DEMO_RIG, where="demo rig")
-    prior = Prior(np.log(np.asarray(rig.robot.nominal_stiffness)), args.prior_sd)
+    rigs = []
+    for spec in (x.strip() for x in args.rigs.split(",") if x.strip()):
+        rigs.append(rig_from_dict(C.DEMO_RIG, where="demo rig") if spec == "demo" else load_rig(spec))
     args.out.mkdir(parents=True, exist_ok=True)
-    rows, t0 = [], time.perf_counter()
+    rows, limits, t0 = [], [], time.perf_counter()
     partial = args.out / "design_benchmark.partial.json"
     with tempfile.TemporaryDirectory() as d:
-        for rep in range(args.replicates):
-            for name in names:
-                r = run_one(rig, prior, name, rep, args, Path(d))
-                rows.append(r)
-                print(f"[{time.perf_counter() - t0:7.0f} s] {name:11s} rep {rep:2d}: to target {r['experiments_to_target']}, "
-                      f"rmse {r['rmse_log_k']:.3f}, {r['wall_s']:.1f} s", flush=True)
-                partial.write_text(json.dumps({"rows": rows}, indent=1))
-    summary = summarise(rows, args)
-    adaptive = min(summary[n]["median_experiments_to_target"] for n in ("adaptive-A", "adaptive-D") if n in summary) if any(
-        n in summary for n in ("adaptive-A", "adaptive-D")) else None
-    rnd = summary.get("random", {}).get("median_experiments_to_target")
-    orc = summary.get("oracle", {}).get("median_experiments_to_target")
-    checks = {
-        "adaptive_over_random": _ratio(adaptive, rnd),
-        "adaptive_over_oracle": _ratio(adaptive, orc),
-    }
-    checks["target_adaptive_le_half_random"] = None if checks["adaptive_over_random"] is None else checks["adaptive_over_random"] <= 0.5
-    checks["target_adaptive_le_1.2_oracle"] = None if checks["adaptive_over_oracle"] is None else checks["adaptive_over_oracle"] <= 1.2
+        for rig in rigs:
+            prior = Prior(np.log(np.asarray(rig.robot.nominal_stiffness)), args.prior_sd)
+            for rep in range(args.rep_start, args.rep_start + args.replicates):
+                lim = limit_one(rig, prior, rep, args)
+                limits.append(lim)
+                print(f"[{time.perf_counter() - t0:7.0f} s] {rig.name} rep {rep:2d}: limit N* = {lim['limit']:.2f} (gap {lim['gap']:.1e}, "
+                      f"{lim['support']} support points, {lim['wall_s']:.2f} s)", flush=True)
+                for name in names:
+                    r = run_one(rig, prior, name, rep, args, Path(d))
+                    rows.append(r)
+                    print(f"[{time.perf_counter() - t0:7.0f} s] {rig.name} {name:18s} rep {rep:2d}: to target {r['experiments_to_target']} "
+                          f"({(r['experiments_to_target'] or math.inf) / lim['limit']:.2f}x), covered {sum(r['covered'])}/{len(r['covered'])}, "
+                          f"{r['wall_s']:.1f} s", flush=True)
+                    partial.write_text(json.dumps({"rows": rows, "limits": limits}, indent=1))
+    return report(rows, limits, [rig.name for rig in rigs], args, t0)
+
+
+def report(rows, limits, rig_names, args, t0) -> int:
+    """Summaries per rig, the JSON and the figure (also for ``--merge`` of separate runs)."""
+    per_rig = {}
+    for rig_name in rig_names:
+        rr = [r for r in rows if r["rig"] == rig_name]
+        ll = [r for r in limits if r["rig"] == rig_name]
+        summary = summarise(rr, ll, args)
+        base = summary.get("adaptive-A", {}).get("median_experiments_to_target")
+        checks = {"median_limit": float(np.median([r["limit"] for r in ll])), "median_limit_gap": float(np.median([r["gap"] for r in ll]))}
+        for name, sm in summary.items():
+            checks[f"{name}_not_worse_than_adaptive-A"] = None if base is None else bool(sm["median_experiments_to_target"] <= base)
+        rnd, orc = summary.get("random", {}).get("median_experiments_to_target"), summary.get("oracle", {}).get("median_experiments_to_target")
+        if base is not None:
+            checks["adaptive_over_random"] = _ratio(base, rnd)
+            checks["adaptive_over_oracle"] = _ratio(base, orc)
+        per_rig[rig_name] = {"summary": summary, "checks": checks, "limits": ll, "rows": rr}
     doc = {
         "benchmark": "design_benchmark",
         "settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
-        "rig": C.DEMO_RIG["name"],
+        "rigs": {k: {kk: vv for kk, vv in v.items() if kk != "rows"} for k, v in per_rig.items()},
         "machine": {"python": sys.version.split()[0], "platform": platform.platform(), "cpus": os.cpu_count(),
                     "loadavg_end": list(os.getloadavg())},
         "wall_s": time.perf_counter() - t0,
-        "summary": summary,
-        "checks": checks,
         "rows": rows,
     }
+    first = next(iter(per_rig.values()))
+    doc["summary"], doc["checks"], doc["rig"] = first["summary"], first["checks"], next(iter(per_rig))
     (args.out / "design_benchmark.json").write_text(json.dumps(doc, indent=1))
-    figure(rows, summary, args, args.out / "design_benchmark.png")
-    partial.unlink(missing_ok=True)
-    print(f"\n{'strategy':12s} {'reached':>8s} {'median n':>9s} {'n (j2..)':>9s} {'median rmse':>12s}")
-    for name, s in summary.items():
-        print(f"{name:12s} {s['reached_target']:>4d}/{s['replicates']:<3d} {s['median_experiments_to_target']:>9.1f} "
-              f"{s['median_experiments_to_target_joints_2_to_n']:>9.1f} {s['median_rmse_log_k']:>12.4f}")
-    print(f"adaptive / random = {checks['adaptive_over_random']}, adaptive / oracle = {checks['adaptive_over_oracle']}")
+    figure(per_rig, args, args.out / "design_benchmark.png")
+    (args.out / "design_benchmark.partial.json").unlink(missing_ok=True)
+    for rig_name, pr in per_rig.items():
+        print(f"\n{rig_name}: limit N* median {pr['checks']['median_limit']:.2f} (duality gap median {pr['checks']['median_limit_gap']:.1e})")
+        print(f"{'strategy':19s} {'reached':>8s} {'median n':>9s} {'n/limit':>8s} {'coverage':>9s} {'band':>13s} {'median rmse':>12s}")
+        for name, sm in pr["summary"].items():
+            b = sm["coverage_band_95"]
+            print(f"{name:19s} {sm['reached_target']:>4d}/{sm['replicates']:<3d} {sm['median_experiments_to_target']:>9.1f} "
+                  f"{sm['median_ratio_to_limit']:>8.2f} {sm['coverage']:>9.3f} {b[0]:>6.3f}-{b[1]:.3f} {sm['median_rmse_log_k']:>12.4f}")
     print(f"wrote {args.out / 'design_benchmark.json'} and {args.out / 'design_benchmark.png'}")
     return 0
 

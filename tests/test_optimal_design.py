@@ -179,3 +179,33 @@ def test_plan_strategy_campaign_stops_with_the_truth_inside(tmp_path, rig):
     with CampaignStore(tmp_path / "plan.db", create=False) as store:
         crit = store.experiments().criterion.tolist()
     assert set(crit) == {"plan"}
+
+
+def test_worst_rel_equals_brute_force():
+    """φ(Σ) − mean_s φ(Σ'_s) with explicit NumPy inverses and the sensor module's H (an independent path)."""
+    from stiffbayes.design.criteria import WORST_REL_BETA, criterion_worst_rel, target_log_sd
+    from stiffbayes.kinematics.robots import load_robot
+    from stiffbayes.mechanics.loads import ForcePull, HangingMass, wrench_base
+    from stiffbayes.mechanics.sensors import PointTracker, design_matrix
+
+    robot = load_robot("ur5")
+    sensor = PointTracker((0.1, 0.0, 0.05), 2e-5)
+    loads = [HangingMass(3.0, (0.3, 0.0, 0.0)), ForcePull(50.0, (0.0, 1.0, 0.0), (0.0, 0.0, 0.05))]
+    rng = np.random.default_rng(0)
+    q = rng.uniform(-2, 2, (3, 6))
+    draws = np.log(np.asarray(robot.nominal_stiffness)) + 0.3 * rng.standard_normal((5, 6))
+    a = rng.standard_normal((6, 6))
+    cov = 0.02 * a @ a.T / 6 + 0.01 * np.eye(6)
+    s2 = target_log_sd(0.12, 0.9) ** 2
+
+    def phi(v):
+        return np.logaddexp(0.0, np.logaddexp.reduce(0.5 * WORST_REL_BETA * np.log(v / s2))) / WORST_REL_BETA
+
+    want = np.zeros((3, 2))
+    for c in range(3):
+        for l in range(2):
+            h = np.asarray(design_matrix(robot, sensor, q[c], np.asarray(wrench_base(robot, loads[l], q[c])))) / 2e-5
+            post = [np.linalg.inv(np.linalg.inv(cov) + (h * np.exp(-th)).T @ (h * np.exp(-th))) for th in draws]
+            want[c, l] = phi(np.diag(cov)) - np.mean([phi(np.diag(p)) for p in post])
+    got = criterion_worst_rel(draws, robot, {"t": sensor}, q, loads, cov=cov, target=0.12, prob=0.9)
+    np.testing.assert_allclose(got, want, rtol=1e-8)
