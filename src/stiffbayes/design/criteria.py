@@ -58,6 +58,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from stiffbayes._buckets import bucket, pad_rows
+from stiffbayes._traces import traced
+from stiffbayes.kinematics._native import TARGET as _NATIVE_TARGET
 from stiffbayes.errors import ConfigurationError
 from stiffbayes.kinematics.chain import fk, jacobian_base
 from stiffbayes.mechanics.loads import force_and_offset
@@ -366,9 +368,17 @@ def _candidate_block(kind: str, robot, sensors, force, offset, ctx, qb):
     return out.reshape(b, l)
 
 
-@eqx.filter_jit
+@functools.lru_cache(maxsize=None)
+def _linear_program(kind: str, batch_size: int):
+    """The linearised scores of one criterion, traced once per machine and version (stiffbayes._traces)."""
+    def run(robot, sensors, force, offset, q, ctx):
+        return _blocked(lambda qb: _candidate_block(kind, robot, sensors, force, offset, ctx, qb), q, batch_size)
+
+    return traced(f"scores-{kind}", run, static=(kind, batch_size), custom_calls=(_NATIVE_TARGET,))
+
+
 def _linear_scores(kind: str, robot, sensors: tuple, force, offset, q, ctx: _Context, batch_size: int):
-    return _blocked(lambda qb: _candidate_block(kind, robot, sensors, force, offset, ctx, qb), q, batch_size)
+    return _linear_program(kind, int(batch_size))(robot, sensors, force, offset, q, ctx)
 
 
 def _nmc_terms(h, x_outer, x_inner, noise):

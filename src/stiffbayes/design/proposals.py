@@ -30,7 +30,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -65,6 +64,8 @@ from stiffbayes.design.criteria import (  # noqa: F401  (re-exported through __a
     posterior_covariance,
     variance_reduction,
 )
+from stiffbayes._traces import traced
+from stiffbayes.kinematics._native import TARGET as _NATIVE_TARGET
 from stiffbayes.errors import ConfigurationError, SafetyError
 from stiffbayes.hardware.safety import describe_reasons, pose_ok
 
@@ -238,7 +239,6 @@ def _refine_solver():
     return optx.BFGS(rtol=1e-8, atol=1e-8)
 
 
-@eqx.filter_jit
 def _refine_kernel(kind: str, robot, sensors: tuple, force, offset, ctx: _Context, q0, load_idx, lo, hi, max_steps: int):
     def score(qc, l):
         h = _whitened_design(robot, sensors, force[l][None], offset[l][None], qc)  # (1, M, n)
@@ -257,6 +257,15 @@ def _refine_kernel(kind: str, robot, sensors: tuple, force, offset, ctx: _Contex
         return lo_c + width * jax.nn.sigmoid(sol.value)
 
     return jax.vmap(one)(q0, load_idx, lo, hi)
+
+
+@functools.lru_cache(maxsize=None)
+def _refine_program(kind: str, max_steps: int):
+    """:func:`_refine_kernel` for one criterion, traced once per machine and version (stiffbayes._traces)."""
+    def run(robot, sensors, force, offset, ctx, q0, load_idx, lo, hi):
+        return _refine_kernel(kind, robot, sensors, force, offset, ctx, q0, load_idx, lo, hi, max_steps)
+
+    return traced(f"refine-{kind}", run, static=(kind, max_steps), custom_calls=(_NATIVE_TARGET,))
 
 
 def refine_candidates(kind: str, draws, robot, sensors, q0, loads, load_index, envelope, *, cov=None, task=None, radius: float = 0.3, max_steps: int = 40,
@@ -291,7 +300,7 @@ def refine_candidates(kind: str, draws, robot, sensors, q0, loads, load_index, e
     lo, hi = np.minimum(lo, q0), np.maximum(hi, q0)
     hi = np.maximum(hi, lo + 1e-9)
     li = jnp.asarray(np.asarray(load_index, dtype=np.int32).reshape(-1))
-    q_ref = np.asarray(_refine_kernel(lin_kind, robot, sens, force, offset, ctx, jnp.asarray(q0), li, jnp.asarray(lo), jnp.asarray(hi), int(max_steps)))
+    q_ref = np.asarray(_refine_program(lin_kind, int(max_steps))(robot, sens, force, offset, ctx, jnp.asarray(q0), li, jnp.asarray(lo), jnp.asarray(hi)))
     ok = np.all(np.isfinite(q_ref), axis=1)
     q_ref = np.where(ok[:, None], q_ref, q0)
     mask, _ = pose_ok(robot, envelope, q_ref)
