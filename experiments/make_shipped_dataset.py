@@ -1,6 +1,6 @@
 """Generate the shipped, *simulated* thesis-like measurement table.
 
-Writes ``src/stiffbayes/datasets/thesis_like.{csv,toml,json}``:
+Writes ``src/stiffbayes/data/examples/thesis_like.{csv,toml,json}`` (or ``--out DIR``):
 
 - robot: UR5 (``load_robot("ur5")``), exact elastostatic simulator with the links'
   weight (:class:`stiffbayes.hardware.sim.SimulatedRobot`), hidden true stiffness
@@ -37,7 +37,7 @@ K_TRUE = [1.3e5, 9.0e4, 6.0e4, 1.6e4, 1.2e4, 1.0e4]
 SIGMA = 2.0e-5
 SEED = 2024
 TIP = (0.5, 0.0, 0.0)
-OUT = Path(__file__).resolve().parents[1] / "src" / "stiffbayes" / "datasets"
+OUT = Path(__file__).resolve().parents[1] / "src" / "stiffbayes" / "data" / "examples"
 
 
 def build():
@@ -92,4 +92,8 @@ def main(out: Path = OUT) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    import argparse
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--out", type=Path, default=OUT, help=f"output folder (default: {OUT})")
+    sys.exit(main(ap.parse_args().out))
