@@ -12,7 +12,9 @@ Then the power against misspecifications the linear-spring model does not have:
 - ``outlier``: one reading 20 σ off;
 - ``gravity_joint2``: joint 2 softens with its gravity torque, x_2 (1 + 0.3 (|τ_g,2| − mean) / sd).
 
-Usage: ``python experiments/model_checks_calibration.py [N] [--out results/model_checks.json]``.
+Usage: ``python experiments/model_checks_calibration.py [N] [--power M] [--sigma-scale F]
+[--out results/model_checks.json]``; ``--timing --out results/model_checks_timing.json``
+times a warm fit without and with the checks.
 """
 
 from __future__ import annotations
@@ -112,6 +114,35 @@ def run(n_sets, n_exp=20, methods=("exact-linear", "laplace"), kinds=KINDS, n_po
     return out
 
 
+def timing(reps=7):
+    """Warm wall time of a fit without and with the checks (same process, same design):
+    Laplace (4000 draws) and NUTS (4 chains x 1000) on the shipped table."""
+    from stiffbayes.data.examples import example_table_path
+    from stiffbayes.data.table import read_table
+    from stiffbayes.inference.fits import dataset_check_context, fit_design
+    from stiffbayes.inference.model import design_from_dataset
+    from stiffbayes.inference.priors import prior_from_meta
+
+    ds = read_table(example_table_path("thesis_like"))
+    prior = prior_from_meta(ds.meta)
+    out = {}
+    for method, kw, n in [("laplace", {}, reps), ("nuts", dict(num_chains=4, num_samples=1000, num_warmup=1000), max(3, reps // 2))]:
+        res = {}
+        for checks in (False, True, False, True):  # interleaved against drifting machine load
+            ts = []
+            for r in range(n):
+                t0 = time.perf_counter()
+                design = design_from_dataset(ds, prior)
+                fit_design(design, prior, method=method, robot=ds.meta.robot, sensors=ds.meta.sensors, seed=r,
+                           checks=dataset_check_context(ds) if checks else False, **kw)
+                ts.append(time.perf_counter() - t0)
+            res.setdefault("with" if checks else "without", []).extend(ts[1:])
+        w, wo = float(np.median(res["with"])), float(np.median(res["without"]))
+        out[method] = {"without_checks_s": wo, "with_checks_s": w, "ratio": w / wo}
+        print(f"{method:8s} warm fit: {wo:.3f} s without checks, {w:.3f} s with, ratio {w / wo:.2f}", flush=True)
+    return out
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("n", nargs="?", type=int, default=200)
@@ -119,7 +150,14 @@ def main(argv=None):
     ap.add_argument("--methods", default="exact-linear,laplace")
     ap.add_argument("--sigma-scale", type=float, default=1.0, help="noise sd as a multiple of 2e-6 m")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "model_checks.json"))
+    ap.add_argument("--timing", action="store_true", help="only time a fit without and with the checks")
     a = ap.parse_args(argv)
+    if a.timing:
+        out = timing()
+        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(a.out).write_text(json.dumps(out, indent=2))
+        print(f"wrote {a.out}")
+        return
     out = run(a.n, methods=tuple(a.methods.split(",")), n_power=a.power, sigma=SIGMA * a.sigma_scale)
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(json.dumps(out, indent=2))

@@ -3,7 +3,7 @@ r"""Checks that say when the stiffness model does not fit the data (issue 12).
 Every Bayesian fit gets a ``checks`` dict (:func:`model_checks`), JSON-ready:
 
 Posterior predictive χ² check
-    For each posterior draw θ_s (compliances, σ, load factors) the mean μ_s = μ(θ_s)
+    For each posterior draw θ_s (at most :data:`LOO_DRAWS`, evenly thinned) (compliances, σ, load factors) the mean μ_s = μ(θ_s)
     and noise scale σ_s of every reading give the discrepancy
 
     .. math:: T(y, \theta_s) = \sum_i \Big(\frac{y_i - \mu_{s,i}}{\sigma_{s,i}}\Big)^2
@@ -66,7 +66,7 @@ import functools
 import warnings
 
 import numpy as np
-from scipy import stats
+from scipy import special, stats
 
 __all__ = [
     "model_checks",
@@ -111,7 +111,7 @@ KHAT_FRACTION = 0.05
 MIN_DOF = 10
 #: at most this many draws enter the checks of an exact-forward fit (each costs a solve)
 EXACT_DRAWS = 256
-#: at most this many draws (evenly thinned) enter PSIS-LOO, the outlier search and k̂
+#: at most this many draws (evenly thinned) enter the checks
 LOO_DRAWS = 1000
 
 
@@ -139,7 +139,7 @@ def ppc_chi2(y, mu, sigma, groups=None, *, likelihood="normal", nu=4.0, seed=0):
     def p_of(sel):
         t_obs = z2[:, sel].sum(axis=1)
         if zrep2 is None:
-            return float(np.mean(stats.chi2.sf(t_obs, int(np.sum(sel))))), t_obs
+            return float(np.mean(special.gammaincc(0.5 * np.sum(sel), 0.5 * t_obs))), t_obs  # = Q_{χ²_k}(T)
         return float(np.mean(zrep2[:, sel].sum(axis=1) >= t_obs)), t_obs
 
     allsel = np.ones(y.shape[0], bool)
@@ -415,6 +415,10 @@ def _draw_arrays(design, samples, cfg, seed=0):
     flat = {k: np.asarray(v, np.float64).reshape((-1,) + np.asarray(v).shape[(2 if lk.ndim == 3 else 1):])
             for k, v in samples.items() if k in ("log_k", "sigma", "load_scale")}
     s = flat["log_k"].shape[0]
+    if s > LOO_DRAWS:  # evenly thinned (keeps every chain's share)
+        step = -(-s // LOO_DRAWS)
+        flat = {k: v[::step] for k, v in flat.items()}
+        s, c = flat["log_k"].shape[0], 1
     if cfg.forward == "exact" and s > EXACT_DRAWS:
         keep = np.sort(np.random.default_rng(seed).choice(s, EXACT_DRAWS, replace=False))
         flat = {k: v[keep] for k, v in flat.items()}
