@@ -66,6 +66,11 @@ class CampaignSettings:
         reading (vibrations of the arm and of a hanging mass decay; 0 in simulation)
     home : (n,) home pose [rad] or None (the UR home for UR robots, else a safe pose
         near the middle of the joint ranges)
+    model : the model the updates and the final fit use, "vjm" | "hd" | "links"
+        (:mod:`stiffbayes.inference.models`); nuisance : its nuisance terms
+        ("loads", "drift", "fixture")
+    bracket : read unloaded–loaded–unloaded; the value is loaded − the mean of the two
+        unloaded readings, so a baseline drifting linearly in time cancels
     """
 
     strategy: str = "adaptive"
@@ -85,9 +90,21 @@ class CampaignSettings:
     settle_timeout_s: float = 30.0
     dwell_s: float = 0.0
     home: tuple | None = None
+    model: str = "vjm"
+    nuisance: tuple = ()
+    bracket: bool = False
 
     def __post_init__(self):
         where = "campaign settings"
+        from stiffbayes.inference.models import check_model
+
+        try:
+            model, nuisance = check_model(self.model, self.nuisance)
+        except ConfigurationError as exc:
+            raise ConfigurationError(f"{where}: {str(exc).replace('argument ', '', 1)}") from None
+        object.__setattr__(self, "nuisance", nuisance)
+        if not isinstance(self.bracket, bool):
+            raise ConfigurationError(f"{where}: 'bracket' must be true or false, got {self.bracket!r}")
         if self.strategy not in STRATEGIES:
             raise ConfigurationError(f"{where}: 'strategy' must be one of {', '.join(STRATEGIES)}, got {self.strategy!r}")
         from stiffbayes.design.proposals import CRITERIA

@@ -243,7 +243,8 @@ class _Fitter:
         self.exp_ids.extend(int(i) for i in ds.experiment_ids())
         seed = self.s.seed * 7919 + step
         if self.state is None:
-            self.state = laplace_start(ds, prior=self.prior, num_draws=self.s.laplace_draws, seed=seed)
+            self.state = laplace_start(ds, prior=self.prior, num_draws=self.s.laplace_draws, seed=seed, model=self.s.model,
+                                       nuisance=self.s.nuisance)
         else:
             self.state = laplace_update(self.state, ds, seed=seed)
         return self.state.log_k_draws(), np.asarray(self.state.design.identified)
@@ -252,8 +253,8 @@ class _Fitter:
         """The model checks (:mod:`stiffbayes.inference.checks`) of the current Laplace state."""
         from stiffbayes.inference.checks import experiment_covariates, model_checks
 
-        if self.state is None:
-            return None
+        if self.state is None or self.s.model != "vjm" or self.s.nuisance:
+            return None  # the checks are of the vjm model (fit --compare judges the others)
         q, w = self.state.raw[0], self.state.raw[1]
         tau_g, tau_l, load = experiment_covariates(self.rig.robot, q, w)
         return model_checks(self.state.design, self.state.samples(), self.state.cfg, prior=self.state.prior, seed=self.s.seed,
@@ -273,7 +274,7 @@ class _Fitter:
             post.checks = self.checks()
             return post
         return fit(self._dataset(frame), method=method, prior=self.prior, num_chains=s.final_chains, num_samples=s.final_samples,
-                   num_warmup=s.final_warmup, seed=s.seed, progress=False)
+                   num_warmup=s.final_warmup, seed=s.seed, progress=False, model=s.model, nuisance=s.nuisance)
 
 
 def _fmt_widths(h) -> str:
@@ -296,7 +297,12 @@ def _summary_dict(h, med, lo, hi, identified) -> dict:
 
 
 def _measure(store, safe, backends: Backends, rig, settings, home, idx: int, plan: PlannedExperiment) -> tuple[np.ndarray, np.ndarray]:
-    """Move, read unloaded, load, read loaded, unload; every reading committed at once."""
+    """Move, read unloaded, load, read loaded, unload; every reading committed at once.
+
+    With ``settings.bracket`` the sensors are read once more after unloading and the
+    unloaded reading stored is the mean of the two (before and after): loaded − mean
+    cancels a baseline that drifts linearly in time (the load and unload take the same time).
+    """
     from stiffbayes.mechanics.loads import wrench_base
 
     load, name = rig.loads[plan.load_index], rig.load_names[plan.load_index]
@@ -313,6 +319,10 @@ def _measure(store, safe, backends: Backends, rig, settings, home, idx: int, pla
         loaded = {nm: np.asarray(b.read(), dtype=np.float64) for nm, b in sensors.items()}
     finally:
         backends.load_handler.remove(safe, load, name)
+    if settings.bracket:
+        _settle(safe, settings)
+        after = {nm: np.asarray(b.read(), dtype=np.float64) for nm, b in sensors.items()}
+        unloaded = {nm: _bracket_mean(rig.sensors[nm], unloaded[nm], after[nm]) for nm in sensors}
     from stiffbayes.mechanics.sensors import differential
 
     for nm in sensors:
@@ -325,6 +335,19 @@ def _measure(store, safe, backends: Backends, rig, settings, home, idx: int, pla
         else:
             store.record_reading(idx, nm, np.zeros_like(d), d, sigma=sensor.sigma)
     return q_act, np.asarray(wrench_base(rig.robot, load, q_act), dtype=np.float64)
+
+
+def _bracket_mean(sensor, before, after):
+    """The mean of two unloaded readings (a pose tracker's rotation: the midpoint of the two rotations)."""
+    from stiffbayes.mechanics.sensors import PoseTracker, differential
+
+    if isinstance(sensor, PoseTracker):
+        d = np.asarray(differential(sensor, before, after), dtype=np.float64)  # [Δs; log(R_a R_bᵀ)]
+        from stiffbayes.mechanics.sensors import matrix_from_rotvec, rotvec_from_matrix
+
+        rot = np.asarray(matrix_from_rotvec(0.5 * d[3:])) @ np.asarray(matrix_from_rotvec(before[3:]))
+        return np.concatenate([0.5 * (before[:3] + after[:3]), np.asarray(rotvec_from_matrix(rot))])
+    return 0.5 * (before + after)
 
 
 class _Session:

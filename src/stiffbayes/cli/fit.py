@@ -29,6 +29,17 @@ that is not identified by a classical method). For the classical methods the int
 the Gaussian confidence interval of the compliance x ± z sd(x) mapped through k = 1/x
 (its upper end is null when x − z sd(x) ≤ 0), median = mean = the point estimate.
 
+Models (issue 12, :mod:`stiffbayes.inference.models`): ``--model vjm|hd|links`` (vjm, the
+virtual-joint model, is the default), ``--nuisance loads,drift,fixture`` (any model),
+``--hd-ratios K1/K2,K3/K2`` (the hd curve's prior medians; K1 > K3 is refused),
+``--fixture-tol offset_sd=M,anchor_sd=M,axis_sd=RAD`` (each ≥ 0). ``--compare
+vjm,hd,links`` fits each (``--method``, default nuts; laplace is fast) and prints the
+PSIS-LOO table (``arviz.compare``) and ``preferred model: NAME``; with ``--json``
+``{"compare": [{"model", "rank", "elpd_loo", "p_loo", "elpd_diff", "se", "dse",
+"weight", "warning", "wall_s"}, ...], "preferred": NAME, "tie": bool}``. The model
+checks are those of vjm: for the other models ``checks`` is null and
+``checks_skipped`` says so.
+
 Bad input (a table that fails validation, a sidecar naming an unknown sensor, a prior
 with a negative width, an unknown option value) ends in one line on stderr, exit 2, and
 nothing is written.
@@ -272,6 +283,11 @@ def fit_command(
     forward: str = typer.Option("linear", "--forward", help="linear | exact forward model."),
     load_scale_sd: Optional[str] = typer.Option(None, "--load-scale-sd", help="Log-sd of an uncertain load-magnitude factor."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show sampler progress on stderr."),
+    model: str = typer.Option("vjm", "--model", help="vjm | hd (harmonic-drive curve) | links (vjm + compliant links)."),
+    nuisance: Optional[str] = typer.Option(None, "--nuisance", help="Comma list of nuisance terms: loads,drift,fixture."),
+    compare: Optional[str] = typer.Option(None, "--compare", help="Fit these models (e.g. vjm,hd,links) and compare their LOO."),
+    hd_ratios: Optional[str] = typer.Option(None, "--hd-ratios", help="Prior medians K1/K2,K3/K2 of the hd curve (0.65,1.3)."),
+    fixture_tol: Optional[str] = typer.Option(None, "--fixture-tol", help="Fixture tolerances offset_sd=M,anchor_sd=M,axis_sd=RAD (>= 0)."),
 ) -> None:
     """Fit a measurement table; write the posterior (or estimate) atomically with --out."""
     from stiffbayes.data.sidecar import read_meta
@@ -290,8 +306,12 @@ def fit_command(
             lss = float(load_scale_sd)
         except ValueError:
             raise ConfigurationError(f"option --load-scale-sd: expected a number, got {load_scale_sd!r}") from None
+    model_opts = _model_options(model, nuisance, hd_ratios, fixture_tol, compare, method, forward)
     meta_obj = read_meta(Path(meta)) if meta else None
     dataset = read_table(Path(data), meta=meta_obj)
+    if compare is not None:
+        _compare(dataset, compare, model_opts, method, s, chains, samples, warmup, likelihood, lss, as_json)
+        return
     if method in CLASSICAL_METHODS:
         from stiffbayes.inference.classical import fit_classical
 
@@ -316,11 +336,79 @@ def fit_command(
             likelihood=likelihood,
             forward=forward,
             load_scale_sd=lss,
+            **model_opts,
         )
         if out_path is not None:
             post.to_netcdf(out_path)
         doc = post.to_dict(p)
+        doc["model"], doc["nuisance"] = model_opts["model"], list(model_opts["nuisance"])
+        if post.info.get("checks_skipped"):
+            doc["checks_skipped"] = post.info["checks_skipped"]
     _emit(doc, as_json)
+
+
+def _model_options(model, nuisance, hd_ratios, fixture_tol, compare, method, forward) -> dict:
+    """The model keywords of :func:`stiffbayes.inference.fits.fit` from the options, checked (one line)."""
+    from stiffbayes.inference.models import check_model
+
+    ratios = None
+    if hd_ratios is not None:
+        try:
+            ratios = tuple(float(v) for v in hd_ratios.split(","))
+        except ValueError:
+            raise ConfigurationError(f"option --hd-ratios: expected two numbers K1/K2,K3/K2, got {hd_ratios!r}") from None
+    tol = None
+    if fixture_tol is not None:
+        tol = {}
+        for part in [p for p in fixture_tol.split(",") if p.strip()]:
+            key, eq, val = part.partition("=")
+            try:
+                tol[key.strip()] = float(val) if eq else None
+            except ValueError:
+                raise ConfigurationError(f"option --fixture-tol: {part.strip()!r} is not KEY=NUMBER") from None
+            if tol[key.strip()] is None:
+                raise ConfigurationError(f"option --fixture-tol: {part.strip()!r} is not KEY=NUMBER")
+    try:
+        model, nuis = check_model(model, nuisance or (), ratios, tol)
+    except ConfigurationError as exc:  # name the option, not the Python argument
+        text = str(exc)
+        for arg, opt in (("model", "--model"), ("nuisance", "--nuisance"), ("hd_ratios", "--hd-ratios"),
+                         ("fixture_tolerance", "--fixture-tol")):
+            text = text.replace(f"argument '{arg}'", f"option {opt}")
+        raise ConfigurationError(text) from None
+    if (compare is not None or model != "vjm" or nuis) and method in CLASSICAL_METHODS + ("exact-linear",):
+        raise ConfigurationError(f"option --method: {method} fits the vjm model only; use nuts, emcee or laplace with "
+                                 + ("--compare" if compare is not None else f"--model {model}"))
+    if (compare is not None or model != "vjm" or nuis) and forward != "linear":
+        raise ConfigurationError("option --forward: the hd and links models and the nuisance terms are first order; use --forward linear")
+    if compare is not None:
+        from stiffbayes.inference.compare import parse_models
+
+        parse_models(compare)
+    return {"model": model, "nuisance": nuis, "hd_ratios": ratios, "fixture_tolerance": tol}
+
+
+def _compare(dataset, models, opts, method, seed, chains, samples, warmup, likelihood, lss, as_json) -> None:
+    """``fit --compare``: the LOO table of the models and the preferred one."""
+    from stiffbayes.inference.compare import compare_models
+
+    opts = {k: v for k, v in opts.items() if k != "model"}
+    res = compare_models(dataset, models, method=method, seed=seed,
+                         num_chains=_int(chains, "--chains", 1), num_samples=_int(samples, "--samples", 1),
+                         num_warmup=_int(warmup, "--warmup", 0), likelihood=likelihood, load_scale_sd=lss, **opts)
+    doc = {"compare": res["compare"], "preferred": res["preferred"], "tie": res["tie"], "method": method,
+           "nuisance": list(opts.get("nuisance") or ())}
+    if as_json:
+        print_json(doc)
+        return
+    typer.echo(f"model comparison by PSIS-LOO ({method}; elpd: higher is better)")
+    typer.echo(f"{'model':>6} {'rank':>4} {'elpd_loo':>11} {'p_loo':>8} {'elpd_diff':>10} {'se':>8} {'dse':>8} {'weight':>7}  warning")
+    for r in res["compare"]:
+        typer.echo(f"{r['model']:>6} {r['rank']:>4} {_fmt(r['elpd_loo'], '.2f'):>11} {_fmt(r['p_loo'], '.1f'):>8} "
+                   f"{_fmt(r['elpd_diff'], '.2f'):>10} {_fmt(r['se'], '.2f'):>8} {_fmt(r['dse'], '.2f'):>8} "
+                   f"{_fmt(r['weight'], '.2f'):>7}  {'Pareto k > 0.7' if r['warning'] else ''}")
+    typer.echo(f"preferred model: {res['preferred']}" + (" (others within one se of it)" if res["tie"] else ""))
+
 
 
 def _emit(doc: dict, as_json: bool) -> None:

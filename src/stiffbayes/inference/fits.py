@@ -60,6 +60,7 @@ from stiffbayes.inference.idata import _fixed_sigmas, _to_idata
 from stiffbayes.inference.laplace import laplace_fit
 from stiffbayes.inference.mcmc import _emcee, _nuts
 from stiffbayes.inference.model import Design, check_options, design_from_dataset
+from stiffbayes.inference.models import attach_model, check_model
 from stiffbayes.inference.posterior import Posterior
 from stiffbayes.inference.potential import _Config
 from stiffbayes.inference.priors import Prior, prior_from_meta
@@ -97,6 +98,11 @@ def fit(
     forward: str = "linear",
     load_scale_sd: float | None = None,
     sigma: dict | None = None,
+    model: str = "vjm",
+    nuisance=(),
+    links=None,
+    fixture_tolerance: dict | None = None,
+    hd_ratios=None,
     **options,
 ) -> Posterior:
     """Fit the stiffness model to a measurement table.
@@ -116,6 +122,12 @@ def fit(
     likelihood : "normal" | "student_t"; forward : "linear" | "exact"
     load_scale_sd : log-sd of an uncertain load-magnitude factor per load case
     sigma : dict sensor name -> σ [SI], overriding the sidecar's noise scales
+    model : "vjm" (default) | "hd" | "links" (:mod:`stiffbayes.inference.models`)
+    nuisance : terms any model can switch on: "loads", "drift", "fixture" (tuple or
+        comma-separated string)
+    links : joints whose links are compliant (model "links"; default 2, 3)
+    fixture_tolerance : dict ``offset_sd`` / ``anchor_sd`` [m], ``axis_sd`` [rad] (each ≥ 0)
+    hd_ratios : (K1/K2, K3/K2) prior medians of the hd curve (default 0.65, 1.3)
     **options : method options — NUTS: ``chain_method`` ("vectorized"),
         ``dense_mass`` (True), ``target_accept_prob`` (0.8), ``max_tree_depth`` (10);
         emcee: ``nwalkers`` (max(32, 4 d)); Laplace: ``max_steps`` (256).
@@ -134,7 +146,10 @@ def fit(
         raise ConfigurationError(f"argument 'prior': expected a Prior, got {type(prior).__name__}")
     prior.check_joints(robot.n_joints)
     check_options(likelihood, forward, load_scale_sd)
+    model, nuisance = _check_model(model, nuisance, forward, method, hd_ratios, fixture_tolerance, links)
     design = design_from_dataset(dataset, prior, sigma=sigma, forward=forward)
+    design = attach_model(design, dataset.arrays(), dict(dataset.meta.sensors), model=model, nuisance=nuisance, links=links,
+                          fixture_tolerance=fixture_tolerance, hd_ratios=hd_ratios)
     checks_context = dataset_check_context(dataset)
     return fit_design(
         design,
@@ -152,8 +167,21 @@ def fit(
         sensors=dataset.meta.sensors,
         robot_ref=_robot_ref(dataset.meta),
         checks=checks_context,
+        model=model,
+        nuisance=nuisance,
         **options,
     )
+
+
+def _check_model(model, nuisance, forward, method, hd_ratios=None, fixture_tolerance=None, links=None):
+    model, nuisance = check_model(model, nuisance, hd_ratios, fixture_tolerance, links)
+    if (model != "vjm" or nuisance) and forward != "linear":
+        raise ConfigurationError(f"argument 'forward': model {model!r} (with nuisance {', '.join(nuisance) or 'none'}) is "
+                                 "first order; use forward='linear'")
+    if (model != "vjm" or nuisance) and method == "exact-linear":
+        raise ConfigurationError(f"argument 'method': exact-linear is the conjugate vjm posterior; model {model!r} "
+                                 f"(nuisance {', '.join(nuisance) or 'none'}) needs nuts, emcee or laplace")
+    return model, nuisance
 
 
 def dataset_check_context(dataset) -> dict:
@@ -182,6 +210,8 @@ def fit_design(
     robot_ref=None,
     log_likelihood: bool = True,
     checks: bool | dict = True,
+    model: str = "vjm",
+    nuisance=(),
     **options,
 ) -> Posterior:
     """:func:`fit` on a prebuilt :class:`Design` (what SBC and campaigns reuse).
@@ -193,18 +223,27 @@ def fit_design(
     if method not in METHODS:
         raise ConfigurationError(f"argument 'method': must be one of {', '.join(METHODS)}, got {method!r}")
     check_options(likelihood, forward, load_scale_sd)
+    model, nuisance = _check_model(model, nuisance, forward, method)
+    if (model != "vjm" or nuisance) and design.extra is None:
+        raise ConfigurationError(f"argument 'design': model {model!r} needs a design from models.attach_model")
     num_chains = _check_int(num_chains, "num_chains", 1)
     num_samples = _check_int(num_samples, "num_samples", 1)
     num_warmup = _check_int(num_warmup, "num_warmup", 0)
-    cfg = _Config(likelihood, forward, None if load_scale_sd is None else float(load_scale_sd), float(options.pop("nu", 4.0)))
+    cfg = _Config(likelihood, forward, None if load_scale_sd is None else float(load_scale_sd), float(options.pop("nu", 4.0)),
+                  model, nuisance)
     t0 = time.perf_counter()
     samples, stats, info = _sample(design, prior, cfg, method, num_chains, num_samples, num_warmup, seed, progress, **options)
     info["wall_s"] = time.perf_counter() - t0
-    info.update(likelihood=cfg.likelihood, forward=cfg.forward, load_scale_sd=cfg.load_scale_sd)
+    info.update(likelihood=cfg.likelihood, forward=cfg.forward, load_scale_sd=cfg.load_scale_sd, model=cfg.model_name,
+                nuisance=list(cfg.nuisance))
     info["sigma_fixed"] = _fixed_sigmas(design)
     idata = _to_idata(design, prior, cfg, samples, stats, log_likelihood=log_likelihood)
     checked = None
-    if checks is not False:
+    if cfg.model_name != "vjm" or cfg.nuisance:
+        # the checks' predictive means are those of vjm (inference.checks); LOO of these
+        # models comes from the InferenceData's pointwise log-likelihood (compare_models)
+        info["checks_skipped"] = f"model checks are of the vjm model; model {cfg.model_name!r} is compared by LOO (fit --compare)"
+    elif checks is not False:
         t1 = time.perf_counter()
         ctx = checks if isinstance(checks, dict) else {}
         checked = model_checks(design, samples, cfg, prior=prior, seed=seed, **ctx)
@@ -245,6 +284,8 @@ def sample_design(
     likelihood: str = "normal",
     forward: str = "linear",
     load_scale_sd: float | None = None,
+    model: str = "vjm",
+    nuisance=(),
     **options,
 ) -> tuple[dict, dict, dict]:
     """The draws of a fit without building the InferenceData (SBC, benchmarks).
@@ -255,5 +296,7 @@ def sample_design(
     if method not in METHODS:
         raise ConfigurationError(f"argument 'method': must be one of {', '.join(METHODS)}, got {method!r}")
     check_options(likelihood, forward, load_scale_sd)
-    cfg = _Config(likelihood, forward, None if load_scale_sd is None else float(load_scale_sd), float(options.pop("nu", 4.0)))
+    model, nuisance = _check_model(model, nuisance, forward, method)
+    cfg = _Config(likelihood, forward, None if load_scale_sd is None else float(load_scale_sd), float(options.pop("nu", 4.0)),
+                  model, nuisance)
     return _sample(design, prior, cfg, method, num_chains, num_samples, num_warmup, seed, False, **options)

@@ -19,6 +19,7 @@ import numpy as np
 from numpyro.infer.util import log_likelihood as _np_log_likelihood
 
 from stiffbayes.inference.model import Design
+from stiffbayes.inference.models import EXTRA_SITES
 from stiffbayes.inference.potential import _bound_model
 
 
@@ -45,6 +46,7 @@ def _to_idata(design, prior, cfg, samples, stats, *, log_likelihood=True):
         post["sigma"] = np.asarray(samples["sigma"])
     if "load_scale" in samples:
         post["load_scale"] = np.asarray(samples["load_scale"])[..., : design.n_load_cases_real]
+    post.update({k: np.asarray(samples[k]) for k in EXTRA_SITES if k in samples})  # the models' own sites
     rows = design.rows()
     coords = {
         "joint": np.arange(1, design.n_joints + 1),
@@ -75,12 +77,14 @@ def _loglik_fn(key):
 
 
 _LL_CHUNK = 1024
+#: the latent sites a log-likelihood evaluation is given (the models' own included)
+_LATENT = ("log_k", "sigma", "load_scale") + EXTRA_SITES
 
 
 def _log_likelihood(design, prior, cfg, samples):
     """Pointwise log-likelihood (C, D, m), in chunks of 1024 draws (one compilation)."""
     c, d = np.asarray(samples["log_k"]).shape[:2]
-    flat = {k: np.asarray(v).reshape((c * d,) + np.asarray(v).shape[2:]) for k, v in samples.items() if k in ("log_k", "sigma", "load_scale")}
+    flat = {k: np.asarray(v).reshape((c * d,) + np.asarray(v).shape[2:]) for k, v in samples.items() if k in _LATENT}
     fn = _loglik_fn(cfg.key())
     rows = design.rows()
     out = np.empty((c * d, rows.size))

@@ -30,9 +30,11 @@ from stiffbayes.data.table import load_dataset
 from stiffbayes.errors import ConfigurationError
 from stiffbayes.inference.idata import _fixed_sigmas, _to_idata
 from stiffbayes.inference.model import Design, design_from_rows
+from stiffbayes.inference.models import check_model
 from stiffbayes.inference.posterior import Posterior
 from stiffbayes.inference.potential import (
     _TOOLS,
+    LATENT_SITES,
     _add_load_scale,
     _Config,
     _initial_point,
@@ -78,7 +80,7 @@ class LaplaceState(eqx.Module):
 
     def samples(self) -> dict:
         """Constrained draws shaped (1, S, ...) (one 'chain')."""
-        return {k: np.asarray(v)[None] for k, v in self.draws.items() if k in ("log_k", "sigma", "load_scale")}
+        return {k: np.asarray(v)[None] for k, v in self.draws.items() if k in LATENT_SITES}
 
     def info(self) -> dict:
         """Optimiser details for :attr:`Posterior.info`."""
@@ -135,7 +137,12 @@ def _laplace_core(tools_key, num_draws, max_steps, importance):
     return traced("laplace", core, static=(tools_key, num_draws, max_steps, importance, spread), custom_calls=(_NATIVE_TARGET,))
 
 
-def laplace_fit(design: Design, prior: Prior, *, num_draws: int = 4000, seed: int = 0, u0=None, max_steps: int = 256,
+#: BFGS steps of a model other than vjm (the hd curve's shape parameters converge in
+#: ~300-1500 steps on a 32-experiment UR5 data set; vjm's 256 is not enough)
+MODEL_MAX_STEPS = 4096
+
+
+def laplace_fit(design: Design, prior: Prior, *, num_draws: int = 4000, seed: int = 0, u0=None, max_steps: int | None = None,
                 likelihood="normal", forward="linear", load_scale_sd=None, importance: bool | None = None, _cfg=None, sensors=None,
                 robot_ref=None, raw=None) -> LaplaceState:
     """Laplace approximation of the posterior (module docstring), as a reusable state.
@@ -148,6 +155,8 @@ def laplace_fit(design: Design, prior: Prior, *, num_draws: int = 4000, seed: in
     """
     cfg = _cfg if _cfg is not None else _Config(likelihood, forward, load_scale_sd, 4.0)
     tools = _model_info(design, prior, cfg)
+    if max_steps is None:
+        max_steps = 256 if cfg.model_name == "vjm" and not cfg.nuisance else MODEL_MAX_STEPS
     if u0 is None:
         u0 = tools["ravel"](_add_load_scale(_initial_point(design, prior), design, cfg))
     use_is = bool(design.infer_names) if importance is None else bool(importance)
@@ -219,14 +228,17 @@ def laplace_update(state: LaplaceState, new, *, seed: int | None = None) -> Lapl
     robot = state.design.robot
     merged = _merge_arrays(state.raw, arrays)
     design, merged = _design_from_raw(robot, state.sensors, merged, state.prior, state.design.sensor_names)
+    design = _attach(design, merged, state.sensors, state.cfg)
     return laplace_fit(design, state.prior, num_draws=state.num_draws, seed=state.seed if seed is None else seed,
                        u0=state.u_map if _same_layout(design, state.design) else None, _cfg=state.cfg,
                        sensors=state.sensors, robot_ref=state.robot_ref, raw=merged)
 
 
 def laplace_start(dataset, *, prior: Prior | None = None, num_draws: int = 1000, seed: int = 0, likelihood="normal",
-                  load_scale_sd=None, sigma=None) -> LaplaceState:
-    """A Laplace state for a campaign, from a (possibly small) data set, ready for updates."""
+                  load_scale_sd=None, sigma=None, model="vjm", nuisance=()) -> LaplaceState:
+    """A Laplace state for a campaign, from a (possibly small) data set, ready for updates.
+
+    ``model`` / ``nuisance``: :mod:`stiffbayes.inference.models` (kept by the updates)."""
     dataset = load_dataset(dataset)
     meta = dataset.meta
     prior = prior_from_meta(meta) if prior is None else prior
@@ -235,7 +247,10 @@ def laplace_start(dataset, *, prior: Prior | None = None, num_draws: int = 1000,
         arrays = _apply_sigma(arrays, meta.sensors, sigma)
     raw = _raw_from_arrays(arrays, meta.sensors)
     design, raw = _design_from_raw(meta.robot, meta.sensors, raw, prior, tuple(arrays.sensor_names))
-    return laplace_fit(design, prior, num_draws=num_draws, seed=seed, _cfg=_Config(likelihood, "linear", load_scale_sd, 4.0),
+    model, nuisance = check_model(model, nuisance)
+    cfg = _Config(likelihood, "linear", load_scale_sd, 4.0, model, nuisance)
+    design = _attach(design, raw, meta.sensors, cfg)
+    return laplace_fit(design, prior, num_draws=num_draws, seed=seed, _cfg=cfg,
                        sensors=meta.sensors, robot_ref=_robot_ref(meta), raw=raw)
 
 
@@ -249,7 +264,22 @@ def _apply_sigma(arrays, sensors, sigma):
 
 
 def _same_layout(a: Design, b: Design) -> bool:
-    return tuple(a.infer_names) == tuple(b.infer_names) and a.n_load_cases == b.n_load_cases and a.n_joints == b.n_joints
+    shapes = [None if d.extra is None else {k: tuple(v.shape) for k, v in d.extra.items()} for d in (a, b)]
+    return (tuple(a.infer_names) == tuple(b.infer_names) and a.n_load_cases == b.n_load_cases and a.n_joints == b.n_joints
+            and shapes[0] == shapes[1])
+
+
+def _attach(design, raw, sensors, cfg):
+    """The design with the arrays of a model other than vjm (:func:`stiffbayes.inference.models.attach_model`)."""
+    if cfg.model_name == "vjm" and not cfg.nuisance:
+        return design
+    from types import SimpleNamespace
+
+    from stiffbayes.inference.models import attach_model
+
+    q, w, e, s, c, v = raw[:6]
+    arrays = SimpleNamespace(q=q, wrench=w, experiment=e, sensor=s, component=c, value=v, sensor_names=tuple(design.sensor_names))
+    return attach_model(design, arrays, dict(sensors), model=cfg.model_name, nuisance=cfg.nuisance)
 
 
 def _design_rows(robot, sensor, q, wrench):

@@ -26,6 +26,7 @@ from stiffbayes.errors import ConfigurationError
 from stiffbayes.inference.laplace import laplace_fit
 from stiffbayes.inference.potential import (
     _TOOLS,
+    LATENT_SITES,
     _add_load_scale,
     _initial_point,
     _jitter,
@@ -94,7 +95,7 @@ def _nuts(design, prior, cfg, num_chains, num_samples, num_warmup, seed, progres
     z, div, steps, eps = runner(design, prior, init, keys)
     flat = {k: v.reshape((num_chains * num_samples,) + v.shape[2:]) for k, v in z.items()}
     cons = tools["constrain_batch"](design, prior, tools["ravel_batch"](flat))
-    samples = {k: np.asarray(v).reshape((num_chains, num_samples) + np.asarray(v).shape[1:]) for k, v in cons.items() if k in ("log_k", "sigma", "load_scale")}
+    samples = {k: np.asarray(v).reshape((num_chains, num_samples) + np.asarray(v).shape[1:]) for k, v in cons.items() if k in LATENT_SITES}
     if progress:
         print(f"NUTS: done in {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
     stats = {"diverging": np.asarray(div), "n_steps": np.asarray(steps)}
@@ -118,7 +119,7 @@ def _nuts_mcmc(design, prior, cfg, num_chains, num_samples, num_warmup, seed, pr
         warnings.filterwarnings("ignore", message="There are not enough devices")
         mcmc.run(jax.random.PRNGKey(seed), design, prior, observations=design.value, init_params=init)
     s = mcmc.get_samples(group_by_chain=True)
-    samples = {k: np.asarray(v) for k, v in s.items() if k in ("log_k", "sigma", "load_scale")}
+    samples = {k: np.asarray(v) for k, v in s.items() if k in LATENT_SITES}
     stats = {"diverging": np.asarray(mcmc.get_extra_fields(group_by_chain=True)["diverging"])}
     return samples, stats, {"num_warmup": num_warmup, "chain_method": chain_method, "dense_mass": bool(dense_mass)}
 
@@ -146,7 +147,7 @@ def _emcee(design, prior, cfg, num_chains, num_samples, num_warmup, seed, progre
     chain = sampler.get_chain(discard=num_warmup)  # (steps, walkers, d)
     flat = jnp.asarray(np.swapaxes(chain, 0, 1).reshape(-1, d))
     cons = tools["constrain_batch"](design, prior, flat)
-    samples = {k: np.asarray(v).reshape((nwalkers, num_samples) + np.asarray(v).shape[1:]) for k, v in cons.items() if k in ("log_k", "sigma", "load_scale")}
+    samples = {k: np.asarray(v).reshape((nwalkers, num_samples) + np.asarray(v).shape[1:]) for k, v in cons.items() if k in LATENT_SITES}
     info = {"nwalkers": nwalkers, "num_warmup": num_warmup, "acceptance_fraction": float(np.mean(sampler.acceptance_fraction))}
     try:
         info["autocorr_time_max"] = float(np.max(sampler.get_autocorr_time(discard=num_warmup, quiet=True)))

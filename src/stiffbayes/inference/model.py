@@ -123,6 +123,8 @@ class Design(eqx.Module):
         else a (1, ·) placeholder so that the shapes do not depend on the data set
     robot : the robot (None for a design built from rows alone)
     sensors : the sensors (tuple, order of ``sensor_names``) for ``forward="exact"``
+    extra : dict of the arrays of a model other than vjm, or of nuisance terms
+        (:func:`stiffbayes.inference.models.attach_model`); None for vjm
     sensor_names, infer_names : static tuples of names (compared by length only)
     n_load_cases : static int, padded number of load cases L
     """
@@ -145,6 +147,7 @@ class Design(eqx.Module):
     offset_tool: jnp.ndarray
     robot: object = None
     sensors: tuple = ()
+    extra: object = None
     sensor_names: tuple = eqx.field(static=True, default=())
     infer_names: tuple = eqx.field(static=True, default=())
     n_load_cases: int = eqx.field(static=True, default=1)
@@ -609,6 +612,8 @@ def stiffness_model(
     load_scale_sd: float | None = None,
     nu: float = STUDENT_T_NU,
     observations=None,
+    model: str = "vjm",
+    nuisance: tuple = (),
 ):
     r"""The numpyro model (module docstring for the equations).
 
@@ -616,6 +621,8 @@ def stiffness_model(
     ``design.infer_names``), ``load_scale`` (one per padded load case, only with
     ``load_scale_sd``; padding cases have no data and keep their prior), ``obs`` (M, masked to the real rows); deterministic ``k``.
     ``observations=None`` draws readings from the prior predictive (used by SBC).
+    ``model`` / ``nuisance``: :mod:`stiffbayes.inference.models` (``"vjm"`` and no
+    nuisance: the model above, unchanged; the others need ``design.extra``).
     """
     n = design.H.shape[1]
     if prior.space == "log_k":
@@ -635,7 +642,12 @@ def stiffness_model(
         sig = jnp.where(design.sigma_known, design.sigma, sigma_inf[design.sigma_slot])
     else:
         sig = design.sigma
-    mean = predict_mean(design, log_k, load_scale, forward=forward)
+    if model == "vjm" and not nuisance:
+        mean = predict_mean(design, log_k, load_scale, forward=forward)
+    else:  # the models of issue 12 (their own sample sites)
+        from stiffbayes.inference.models import model_mean
+
+        mean = model_mean(design, log_k, load_scale, model=model, nuisance=nuisance)
     if likelihood == "normal":
         noise = dist.Normal(mean, sig)
     elif likelihood == "student_t":

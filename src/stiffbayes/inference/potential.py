@@ -26,20 +26,32 @@ from jax.flatten_util import ravel_pytree
 from numpyro.infer.util import initialize_model
 
 from stiffbayes.inference.model import Design, stiffness_model
+from stiffbayes.inference.models import EXTRA_SITES
 from stiffbayes.inference.priors import Prior, compliance_moments
+
+
+#: the sample sites a fit returns (the models' own included, :mod:`stiffbayes.inference.models`)
+LATENT_SITES = ("log_k", "sigma", "load_scale") + EXTRA_SITES
 
 
 # ----------------------------------------------------------------- model options
 class _Config(eqx.Module):
-    """Static model options (hashable): the cache key of compiled functions."""
+    """Static model options (hashable): the cache key of compiled functions.
+
+    ``model_name`` / ``nuisance``: the model of :mod:`stiffbayes.inference.models`
+    ("vjm" and no nuisance: the key of before, so vjm's compiled functions are the same).
+    """
 
     likelihood: str = eqx.field(static=True, default="normal")
     forward: str = eqx.field(static=True, default="linear")
     load_scale_sd: float | None = eqx.field(static=True, default=None)
     nu: float = eqx.field(static=True, default=4.0)
+    model_name: str = eqx.field(static=True, default="vjm")
+    nuisance: tuple = eqx.field(static=True, default=())
 
     def key(self):
-        return (self.likelihood, self.forward, self.load_scale_sd, self.nu)
+        base = (self.likelihood, self.forward, self.load_scale_sd, self.nu)
+        return base if self.model_name == "vjm" and not self.nuisance else base + (self.model_name, tuple(self.nuisance))
 
     def model(self):
         return _bound_model(self.key())
@@ -47,8 +59,11 @@ class _Config(eqx.Module):
 
 @functools.lru_cache(maxsize=None)
 def _bound_model(key):
-    likelihood, forward, load_scale_sd, nu = key
-    return functools.partial(stiffness_model, likelihood=likelihood, forward=forward, load_scale_sd=load_scale_sd, nu=nu)
+    likelihood, forward, load_scale_sd, nu = key[:4]
+    if len(key) == 4:
+        return functools.partial(stiffness_model, likelihood=likelihood, forward=forward, load_scale_sd=load_scale_sd, nu=nu)
+    return functools.partial(stiffness_model, likelihood=likelihood, forward=forward, load_scale_sd=load_scale_sd, nu=nu,
+                             model=key[4], nuisance=key[5])
 
 
 def _tools_key(design, prior, cfg):
@@ -60,7 +75,7 @@ def _tools_key(design, prior, cfg):
         prior.space,
         prior.sigma_family,
         prior.sigma_overrides,
-    )
+    ) + (() if design.extra is None else (tuple((k, tuple(v.shape)) for k, v in sorted(design.extra.items())),))
 
 
 # --------------------------------------------------------------------- potential
@@ -155,9 +170,15 @@ def _initial_point(design: Design, prior: Prior):
 
 
 def _add_load_scale(u, design, cfg):
+    """``u`` plus the starting values of the load scales and of the sites of a model
+    other than vjm (:func:`stiffbayes.inference.models.initial_values`)."""
     if cfg.load_scale_sd is not None:
         u = dict(u)
         u["load_scale"] = np.zeros(design.n_load_cases)
+    if cfg.model_name != "vjm" or cfg.nuisance:
+        from stiffbayes.inference.models import initial_values
+
+        u = dict(u, **initial_values(design, cfg.model_name, cfg.nuisance))
     return u
 
 

@@ -1,0 +1,75 @@
+r"""Which model fits the data: PSIS-LOO comparison of :mod:`stiffbayes.inference.models` (issue 12).
+
+:func:`compare_models` fits every named model to one data set (the same prior, method
+and nuisance terms) and ranks them by the expected log pointwise predictive density
+of leave-one-out cross-validation, elpd_loo (Pareto-smoothed importance sampling of
+each fit's pointwise log-likelihood, ``arviz.compare``). The preferred model is the
+simplest (the order of :data:`~stiffbayes.inference.models.MODELS`: vjm, links, hd)
+whose elpd_loo is within :data:`TIE_SE` standard errors of the difference (``dse``)
+of the best one: a richer model must earn its parameters.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+from stiffbayes.errors import ConfigurationError
+from stiffbayes.inference.models import MODELS, check_model
+
+__all__ = ["compare_models", "parse_models", "TIE_SE"]
+
+#: a model within this many standard errors (dse) of the best one ties with it
+TIE_SE = 1.0
+
+
+def parse_models(text) -> tuple:
+    """``"vjm,hd,links"`` (or a sequence) -> the model names, each checked, at least two."""
+    names = [s.strip() for s in text.split(",")] if isinstance(text, str) else [str(s) for s in text]
+    names = [s for s in names if s]
+    for nm in names:
+        check_model(nm)
+    if len(set(names)) < 2 or len(set(names)) != len(names):
+        raise ConfigurationError(f"option --compare: name at least two different models ({', '.join(MODELS)}), got {text!r}")
+    return tuple(names)
+
+
+def compare_models(dataset, models=("vjm", "hd", "links"), *, method="laplace", **fit_options) -> dict:
+    """Fit each model and compare their LOO (module docstring).
+
+    Returns
+    -------
+    dict with ``compare``: one row per model, best first (``model``, ``rank``,
+    ``elpd_loo``, ``p_loo``, ``elpd_diff``, ``se``, ``dse``, ``weight``, ``warning``,
+    ``wall_s``), ``preferred`` (a model name), ``tie`` (the preferred one is not the
+    top-ranked one, or another is within the tie band) and ``posteriors`` (name -> Posterior).
+    """
+    import arviz as az
+
+    from stiffbayes.data.table import load_dataset
+    from stiffbayes.inference.fits import fit
+
+    models = parse_models(models)
+    dataset = load_dataset(dataset)
+    if method == "laplace":
+        # LOO needs draws of the posterior: the Laplace Gaussian of the hd curve's shape is
+        # too wide in its weakly identified directions (p_loo ~ 1e4 on a 32-experiment set),
+        # its Pareto-smoothed importance resampling (laplace_fit) is not (p_loo ~ 10)
+        fit_options.setdefault("importance", True)
+    posts = {}
+    for nm in models:
+        posts[nm] = fit(dataset, method=method, model=nm, progress=False, **fit_options)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        table = az.compare({nm: p.idata for nm, p in posts.items()}, ic="loo")
+    rows = []
+    for nm, r in table.iterrows():
+        def num(v):
+            return None if v is None or not math.isfinite(float(v)) else float(v)
+
+        rows.append({"model": str(nm), "rank": int(r["rank"]), "elpd_loo": num(r["elpd_loo"]), "p_loo": num(r["p_loo"]),
+                     "elpd_diff": num(r["elpd_diff"]), "se": num(r["se"]), "dse": num(r["dse"]), "weight": num(r["weight"]),
+                     "warning": bool(r["warning"]), "wall_s": float(posts[str(nm)].info.get("wall_s", float("nan")))})
+    tied = [r["model"] for r in rows if r["rank"] == 0 or (r["elpd_diff"] or 0.0) <= TIE_SE * (r["dse"] or 0.0)]
+    preferred = min(tied, key=MODELS.index)
+    return {"compare": rows, "preferred": preferred, "tie": len(tied) > 1, "posteriors": posts}
