@@ -95,7 +95,7 @@ def _store(path: Path, exported) -> None:
         _cache._warn_once(f"the compilation cache could not be written ({exc.strerror or exc}); going on without it")
 
 
-def traced(name: str, fn: Callable, *, static=(), custom_calls: tuple[str, ...] = ()) -> Callable:
+def traced(name: str, fn: Callable, *, static=(), custom_calls: tuple[str, ...] = (), prepare: Callable | None = None) -> Callable:
     """``fn`` (jittable, arrays in, a tuple/list/dict of arrays out) with its trace cached.
 
     Parameters
@@ -107,6 +107,8 @@ def traced(name: str, fn: Callable, *, static=(), custom_calls: tuple[str, ...] 
     static : the options ``fn`` closes over (hashable, part of the key)
     custom_calls : FFI targets the trace may contain (stiffbayes's own kernel), allowed
         through ``jax.export``'s safety check
+    prepare : called before every call (e.g. registering those FFI targets, which tracing
+        would otherwise have done: a program loaded from disk is not traced)
     """
 
     keys: set[str] = set()
@@ -115,6 +117,8 @@ def traced(name: str, fn: Callable, *, static=(), custom_calls: tuple[str, ...] 
         import jax
         import jax.numpy as jnp
 
+        if prepare is not None:
+            prepare()
         leaves, treedef = jax.tree_util.tree_flatten(args)
         leaves = [jnp.asarray(x) for x in leaves]
         avals = tuple((tuple(x.shape), str(x.dtype)) for x in leaves)

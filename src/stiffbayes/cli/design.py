@@ -46,7 +46,7 @@ def design_command(
     """Propose the next experiment (pose and load) from a posterior and a rig."""
     from stiffbayes.campaign.rig import load_rig
     from stiffbayes.design.proposals import next_experiment
-    from stiffbayes.inference.posterior import Posterior
+    from stiffbayes.inference.draws_file import read_log_k_draws
 
     if criterion not in CRITERION_CHOICES:
         raise ConfigurationError(f"option --criterion: must be one of {', '.join(CRITERION_CHOICES)}, got {criterion!r}")
@@ -55,8 +55,7 @@ def design_command(
     if seed < 0:
         raise ConfigurationError(f"option --seed: must be >= 0, got {seed}")
     the_rig = load_rig(rig)
-    post = Posterior.from_netcdf(Path(posterior))
-    draws = post.log_k_draws()
+    draws = read_log_k_draws(Path(posterior))  # without ArviZ: the design needs only the draws
     n = the_rig.robot.n_joints
     if draws.shape[1] != n:
         raise ConfigurationError(f"{posterior}: the posterior has {draws.shape[1]} joints but the rig's robot {the_rig.robot.name!r} has {n}")

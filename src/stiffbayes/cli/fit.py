@@ -89,9 +89,9 @@ def _int(text: str, name: str, minimum: int) -> int:
 
 # ------------------------------------------------------------------ classical
 def _z(prob: float) -> float:
-    from scipy.stats import norm
+    from statistics import NormalDist  # the stdlib's: scipy.stats costs ~0.5 s of import
 
-    return float(norm.ppf(0.5 + prob / 2))
+    return float(NormalDist().inv_cdf(0.5 + prob / 2))
 
 
 def _classical_joints(k, k_sd, x, x_var, identified, prob):

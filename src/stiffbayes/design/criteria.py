@@ -60,6 +60,7 @@ import numpy as np
 from stiffbayes._buckets import bucket, pad_rows
 from stiffbayes._traces import traced
 from stiffbayes.kinematics._native import TARGET as _NATIVE_TARGET
+from stiffbayes.kinematics._native import available as _native_available
 from stiffbayes.errors import ConfigurationError
 from stiffbayes.kinematics.chain import fk, jacobian_base
 from stiffbayes.mechanics.loads import force_and_offset
@@ -374,7 +375,7 @@ def _linear_program(kind: str, batch_size: int):
     def run(robot, sensors, force, offset, q, ctx):
         return _blocked(lambda qb: _candidate_block(kind, robot, sensors, force, offset, ctx, qb), q, batch_size)
 
-    return traced(f"scores-{kind}", run, static=(kind, batch_size), custom_calls=(_NATIVE_TARGET,))
+    return traced(f"scores-{kind}", run, static=(kind, batch_size), custom_calls=(_NATIVE_TARGET,), prepare=_native_available)
 
 
 def _linear_scores(kind: str, robot, sensors: tuple, force, offset, q, ctx: _Context, batch_size: int):
@@ -459,11 +460,11 @@ def target_log_sd(target: float, prob: float = 0.95) -> float:
     For log k ~ N(μ, σ²): (k_hi − k_lo) / (2 k_med) = sinh(z σ), z = Φ⁻¹((1 + p)/2), so
     σ = asinh(target) / z (0.0509 for ±10 % at 95 %).
     """
-    from scipy.stats import norm
+    from statistics import NormalDist  # the stdlib's: scipy.stats costs ~0.5 s of import
 
     if not (0 < float(target) and 0 < float(prob) < 1):
         raise ConfigurationError(f"argument 'target'/'prob': need target > 0 and 0 < prob < 1, got {target!r}, {prob!r}")
-    return float(np.arcsinh(float(target)) / norm.ppf(0.5 * (1.0 + float(prob))))
+    return float(np.arcsinh(float(target)) / NormalDist().inv_cdf(0.5 * (1.0 + float(prob))))
 
 
 def criterion_worst_rel(draws, robot, sensors, q, loads, *, cov=None, target: float = 0.10, prob: float = 0.95, batch_size: int = 128):

@@ -408,7 +408,7 @@ def plan_design(draws, rig, q, *, target: float = 0.10, prob: float = 0.95, join
     s_j = s · min(1, sd_j / (asinh(h_j) / z)). ``h``: the pool's whitened design
     matrices (K, M, n), if already computed. Returns (design, (K, n, n) information).
     """
-    from scipy.stats import norm
+    from statistics import NormalDist  # the stdlib's: scipy.stats costs ~0.5 s of import
 
     n = rig.robot.n_joints
     d = np.asarray(draws, dtype=np.float64)
@@ -420,7 +420,7 @@ def plan_design(draws, rig, q, *, target: float = 0.10, prob: float = 0.95, join
     f = information_matrices(hh, sub)
     cov = np.atleast_2d(np.cov(d, rowvar=False))
     p = np.linalg.inv(0.5 * (cov + cov.T))
-    z = norm.ppf(0.5 * (1.0 + prob))
+    z = NormalDist().inv_cdf(0.5 * (1.0 + prob))
     k = np.exp(d)
     lo, med, hi = np.quantile(k, [(1 - prob) / 2, 0.5, (1 + prob) / 2], axis=0)
     sd_emp = np.arcsinh((hi - lo) / (2 * med)) / z

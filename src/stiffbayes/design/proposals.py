@@ -66,6 +66,7 @@ from stiffbayes.design.criteria import (  # noqa: F401  (re-exported through __a
 )
 from stiffbayes._traces import traced
 from stiffbayes.kinematics._native import TARGET as _NATIVE_TARGET
+from stiffbayes.kinematics._native import available as _native_available
 from stiffbayes.errors import ConfigurationError, SafetyError
 from stiffbayes.hardware.safety import describe_reasons, pose_ok
 
@@ -265,7 +266,7 @@ def _refine_program(kind: str, max_steps: int):
     def run(robot, sensors, force, offset, ctx, q0, load_idx, lo, hi):
         return _refine_kernel(kind, robot, sensors, force, offset, ctx, q0, load_idx, lo, hi, max_steps)
 
-    return traced(f"refine-{kind}", run, static=(kind, max_steps), custom_calls=(_NATIVE_TARGET,))
+    return traced(f"refine-{kind}", run, static=(kind, max_steps), custom_calls=(_NATIVE_TARGET,), prepare=_native_available)
 
 
 def refine_candidates(kind: str, draws, robot, sensors, q0, loads, load_index, envelope, *, cov=None, task=None, radius: float = 0.3, max_steps: int = 40,

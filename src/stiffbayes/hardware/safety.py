@@ -73,6 +73,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from stiffbayes._buckets import bucket, pad_rows
+from stiffbayes._traces import traced
+from stiffbayes.kinematics._native import TARGET as _NATIVE_TARGET
+from stiffbayes.kinematics._native import available as _native_available
 from stiffbayes.errors import SafetyError
 from stiffbayes.hardware.envelope import Envelope
 from stiffbayes.kinematics.chain import jacobian_base, joint_frames
@@ -201,7 +205,20 @@ def pose_ok(robot: Robot, envelope: Envelope, q):
     keep the candidate batch shape fixed. Usable inside a traced function as well.
     Path checks (moveJ from the current pose) are :func:`check_motion`'s job.
     """
-    return _pose_codes_jit(robot, envelope, q)
+    if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves((robot, envelope, q))):
+        return _pose_codes_jit(robot, envelope, q)
+    qa = np.asarray(q, dtype=np.float64)
+    if qa.ndim == 0 or qa.size == 0:
+        return _pose_codes_jit(robot, envelope, qa)
+    # a concrete batch: padded to a bucket and run through the traced program (few
+    # compiled shapes, no re-tracing in a warm process; rows are independent)
+    batch, flat = qa.shape[:-1], qa.reshape((-1, qa.shape[-1]))
+    b = flat.shape[0]
+    mask, codes = _pose_codes_traced(robot, envelope, pad_rows(flat, bucket(b)))
+    return mask[:b].reshape(batch), codes[:b].reshape(batch)
+
+
+_pose_codes_traced = traced("pose-codes", _pose_codes, custom_calls=(_NATIVE_TARGET,), prepare=_native_available)
 
 
 def describe_reasons(code: int) -> list[str]:

@@ -43,6 +43,7 @@ from stiffbayes.inference.potential import (
 )
 from stiffbayes.inference.priors import Prior, prior_from_meta
 from stiffbayes.kinematics._native import TARGET as _NATIVE_TARGET
+from stiffbayes.kinematics._native import available as _native_available
 
 __all__ = ["LaplaceState", "laplace_fit", "laplace_start", "laplace_update", "PSIS_KHAT_MAX", "PSIS_SPREAD"]
 
@@ -134,7 +135,7 @@ def _laplace_core(tools_key, num_draws, max_steps, importance):
         return u, cov, draws, ok, sol.stats["num_steps"], pe, log_w
 
     # traced once per machine and version (stiffbayes._traces), compiled once (the XLA cache)
-    return traced("laplace", core, static=(tools_key, num_draws, max_steps, importance, spread), custom_calls=(_NATIVE_TARGET,))
+    return traced("laplace", core, static=(tools_key, num_draws, max_steps, importance, spread), custom_calls=(_NATIVE_TARGET,), prepare=_native_available)
 
 
 #: BFGS steps of a model other than vjm (the hd curve's shape parameters converge in

@@ -34,6 +34,7 @@ from stiffbayes.inference.potential import (
     _tools_key,
 )
 from stiffbayes.kinematics._native import TARGET as _NATIVE_TARGET
+from stiffbayes.kinematics._native import available as _native_available
 
 
 # ------------------------------------------------------------------------ NUTS
@@ -76,7 +77,7 @@ def _nuts_runner(tools_key, num_samples, num_warmup, dense_mass, target_accept_p
     # traced once per machine and version (stiffbayes._traces), compiled once (the XLA cache)
     return traced("nuts", jax.vmap(one, in_axes=(None, None, 0, 0)),
                   static=(tools_key, num_samples, num_warmup, dense_mass, target_accept_prob, max_tree_depth),
-                  custom_calls=(_NATIVE_TARGET,))
+                  custom_calls=(_NATIVE_TARGET,), prepare=_native_available)
 
 
 def _nuts(design, prior, cfg, num_chains, num_samples, num_warmup, seed, progress, *, chain_method="vectorized",

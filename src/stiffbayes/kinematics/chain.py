@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from stiffbayes._buckets import bucket, pad_rows
+from stiffbayes._traces import traced
 from stiffbayes.errors import ConfigurationError
 from stiffbayes.kinematics import _native
 from stiffbayes.kinematics.robot import Robot
@@ -402,17 +403,20 @@ def _batched(core, *, native=None):
                 return out
         return _blocked(core, cst, robot.offsets, flat)
 
+    program = traced(f"kinematics-{core.__name__}", run_flat.__wrapped__, custom_calls=(_native.TARGET,), prepare=_native.available)
+
     def run(robot: Robot, q):
         batch = q.shape[:-1]
         flat = q.reshape((-1, q.shape[-1]))
         b = flat.shape[0]
-        if not _is_traced(flat) and b > 1:
-            # a concrete batch of several poses: pad to a bucket (few compiled shapes, the
-            # persistent cache keeps them); rows are independent, so the real rows'
-            # results are bit-identical to an unpadded call. Single poses stay unpadded.
-            out = run_flat(_shared(robot), pad_rows(flat, bucket(b)))[:b]
-        else:
+        if b == 0 or _is_traced(flat) or any(_is_traced(x) for x in jax.tree_util.tree_leaves(robot)):
             out = run_flat(_shared(robot), flat)
+        else:
+            # a concrete batch: padded to a bucket (few compiled shapes, the persistent
+            # cache keeps them; rows are independent, so the real rows' results do not
+            # depend on the padding) and run through the traced program (no re-tracing
+            # in a warm process, stiffbayes._traces)
+            out = program(_shared(robot), pad_rows(flat, bucket(b) if b > 1 else 1))[:b]
         return out.reshape(batch + out.shape[1:])
 
     return run
