@@ -195,12 +195,13 @@ def test_bracket_cancels_a_linear_drift(tmp_path):
         "safety": {"table_z": 0.0, "clearance": 0.05, "box_lo": [-1.0, -1.0, 0.0], "box_hi": [1.0, 1.0, 1.1], "sigma_min": 0.05},
     }, where="test rig")
 
-    def readings(bracket, drift):
+    def readings(bracket, drift, model="vjm"):
         s = C.CampaignSettings(strategy="random", target=1e-4, max_experiments=3, seed=5, n_candidates=64, laplace_draws=100,
-                               final_method="laplace", bracket=bracket)
+                               final_method="laplace", bracket=bracket, model=model)
         sim = C.simulation_from_dict({"truth_seed": 5, "seed": 5, **({"drift_per_s": drift} if drift else {})}, rig.robot, "t")
-        path = tmp_path / f"c_{bracket}_{drift}.db"
-        C.run_campaign(C.CampaignConfig(rig=rig, settings=s, simulation=sim, source="t"), path, progress=False)
+        path = tmp_path / f"c_{bracket}_{drift}_{model}.db"
+        res = C.run_campaign(C.CampaignConfig(rig=rig, settings=s, simulation=sim, source="t"), path, progress=False)
+        assert res.posterior.info["model"] == model  # the loop's Laplace updates fit the campaign's model
         with CampaignStore(path, create=False) as st:
             frame, _ = st.readings_table()
             assert st.campaign()["config"]["campaign"]["bracket"] is bracket
@@ -213,3 +214,14 @@ def test_bracket_cancels_a_linear_drift(tmp_path):
     # one read each side: every reading carries rate x 30 s (tens of σ); bracketed: only noise
     assert np.max(np.abs(single - clean)) > 10 * sigma
     assert np.max(np.abs(bracketed - clean)) < 6 * sigma
+    # [campaign] model = "links" reaches the updates and the final fit
+    assert np.array_equal(readings(True, drift, model="links"), bracketed)
+    # the protocol travels with the exported table (column bracket = 1) and reads back
+    from stiffbayes.campaign.export import export_table
+    from stiffbayes.data.table import read_table
+
+    table, _ = export_table(tmp_path / f"c_True_{drift}_vjm.db", tmp_path / "bracketed.csv")
+    back = read_table(table)
+    assert list(back.frame["bracket"].unique()) == [1] and np.allclose(back.frame["value"], bracketed)
+    table, _ = export_table(tmp_path / f"c_False_{drift}_vjm.db", tmp_path / "single.csv")
+    assert "bracket" not in read_table(table).frame.columns

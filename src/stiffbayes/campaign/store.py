@@ -467,6 +467,8 @@ class CampaignStore(StoreConnection):
         frame = pd.DataFrame.from_records(recs, columns=cols)
         frame = frame.astype({"experiment": "int64", "component": "int64", "value": "float64", "sigma": "float64", **{c: "float64" for c in cols[1 : 1 + n + 6]}})
         frame["sensor"] = frame["sensor"].astype(object)
+        if ((camp["config"] or {}).get("campaign") or {}).get("bracket"):
+            frame["bracket"] = np.ones(len(frame), dtype=np.int64)  # read unloaded-loaded-unloaded (CampaignSettings.bracket)
         sidecar = {"robot": camp["robot"], "sensors": camp["sensors"]}
         if loads:
             sidecar["loads"] = {f"load{k}": v for k, v in enumerate(loads.values())}

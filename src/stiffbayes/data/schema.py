@@ -4,7 +4,7 @@ The columns, in the order written (long format, one row per scalar reading; the 
 of each is in :mod:`stiffbayes.data.table`)::
 
     experiment, q1_rad .. qn_rad, fx_N, fy_N, fz_N, mx_Nm, my_Nm, mz_Nm,
-    sensor, component, value[, sigma]
+    sensor, component, value[, sigma][, bracket]
 
 :func:`_validate_frame` types a raw frame (text cells of a CSV or the columns of a
 Parquet file) against its :class:`~stiffbayes.data.sidecar.Meta` and refuses every
@@ -34,7 +34,7 @@ __all__ = ["WRENCH_COLUMNS", "joint_columns", "columns_for"]
 
 #: the wrench columns, in order (base frame, [f; m] at the TCP)
 WRENCH_COLUMNS = ("fx_N", "fy_N", "fz_N", "mx_Nm", "my_Nm", "mz_Nm")
-_OPTIONAL = ("sigma",)
+_OPTIONAL = ("sigma", "bracket")  # bracket: 1 = read unloaded-loaded-unloaded (campaign option)
 _WRENCH_RE = re.compile(r"^(f[xyz]|m[xyz])(_.*)?$", re.IGNORECASE)
 _JOINT_RE = re.compile(r"^q(\d+)(_.*)?$", re.IGNORECASE)
 
@@ -165,7 +165,7 @@ def _check_columns(columns, n: int, path) -> bool:
     allowed = set(required) | set(_OPTIONAL)
     for c in cols:
         if c not in allowed:
-            raise DataError(f"{_where(path, col=c)}: unknown column (allowed: {', '.join(required)}, sigma)")
+            raise DataError(f"{_where(path, col=c)}: unknown column (allowed: {', '.join(required)}, {', '.join(_OPTIONAL)})")
     return "sigma" in seen
 
 
@@ -209,6 +209,13 @@ def _validate_frame(raw: pd.DataFrame, meta: Meta, path) -> pd.DataFrame:
             i = int(np.argmax(bad))
             raise DataError(f"{_where(path, i, 'sigma')}: sigma must be > 0, got {float(sig[i])!r}")
         out["sigma"] = sig
+    if "bracket" in raw.columns:  # the reading's protocol: 1 = loaded − mean of the unloaded before and after
+        br = _int_column(raw["bracket"], "bracket", path)
+        bad = (br != 0) & (br != 1)
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise DataError(f"{_where(path, i, 'bracket')}: bracket must be 0 or 1, got {int(br[i])}")
+        out["bracket"] = br
     frame = pd.DataFrame(out)
     frame["sensor"] = frame["sensor"].astype(object)
     # one pose and one wrench per experiment
@@ -226,7 +233,7 @@ def _validate_frame(raw: pd.DataFrame, meta: Meta, path) -> pd.DataFrame:
             f"{_where(path, i, col)}: experiment {int(exp[i])} has {col} = {float(vals[i, j])!r} here but "
             f"{float(vals[i0, j])!r} in row {_row(i0)}; every row of an experiment must carry the same pose and wrench"
         )
-    return frame[list(columns_for(n, sigma=has_sigma))]
+    return frame[list(columns_for(n, sigma=has_sigma)) + (["bracket"] if "bracket" in frame.columns else [])]
 
 
 def _n_components(sensor, n: int) -> int:

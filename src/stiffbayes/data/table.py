@@ -233,7 +233,7 @@ def _csv_text(frame: pd.DataFrame) -> pd.DataFrame:
     out = {}
     for c in frame.columns:
         col = frame[c]
-        if c in ("experiment", "component"):
+        if c in ("experiment", "component", "bracket"):
             out[c] = [str(int(v)) for v in col.to_numpy()]
         elif c == "sensor":
             out[c] = [str(v) for v in col.to_numpy(dtype=object)]

@@ -100,7 +100,8 @@ class LaplaceState(eqx.Module):
     def posterior(self, *, log_likelihood: bool = False) -> Posterior:
         """The full :class:`Posterior` (InferenceData) of this approximation."""
         info = self.info()
-        info.update(likelihood=self.cfg.likelihood, forward=self.cfg.forward, load_scale_sd=self.cfg.load_scale_sd, sigma_fixed=_fixed_sigmas(self.design))
+        info.update(likelihood=self.cfg.likelihood, forward=self.cfg.forward, load_scale_sd=self.cfg.load_scale_sd, sigma_fixed=_fixed_sigmas(self.design),
+                    model=self.cfg.model_name, nuisance=list(self.cfg.nuisance))
         idata = _to_idata(self.design, self.prior, self.cfg, self.samples(), {}, log_likelihood=log_likelihood)
         return Posterior(idata, method="laplace", robot=self.design.robot, sensors=self.sensors, prior=self.prior,
                          identified=np.asarray(self.design.identified), robot_ref=self.robot_ref, info=info)

@@ -232,12 +232,14 @@ def attach_model(design, arrays, sensors, *, model="vjm", nuisance=(), links=Non
 
         tubes = _default_links(robot, links)
         A = np.zeros((m, len(tubes)))
+        sx = {}  # (experiment, sensor) -> S^x
+        for i in range(m):
+            if (exp[i], sens[i]) not in sx:
+                sx[exp[i], sens[i]] = _sensor_twist_matrix(robot, sensors[names[sens[i]]], q[exp[i]])
         for li, (j, tube) in enumerate(tubes.items()):
             c = np.asarray(link_tcp_compliance(robot, jnp.asarray(q), {j: tube}))  # (E, 6, 6)
             tw = np.einsum("eij,ej->ei", c, wrench)  # TCP twist per unit factor
-            for i in range(m):
-                sx = _sensor_twist_matrix(robot, sensors[names[sens[i]]], q[exp[i]])
-                A[i, li] = sx[comp[i]] @ tw[exp[i]]
+            A[:, li] = [sx[exp[i], sens[i]][comp[i]] @ tw[exp[i]] for i in range(m)]
         extra["A_links"] = rows(A, (len(tubes),))
     n_exp = int(exp.max()) + 1 if m else 1
     if "loads" in nuisance:
