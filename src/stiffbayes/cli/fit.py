@@ -341,7 +341,8 @@ def fit_command(
         if out_path is not None:
             post.to_netcdf(out_path)
         doc = post.to_dict(p)
-        doc["model"], doc["nuisance"] = model_opts["model"], list(model_opts["nuisance"])
+        if model_opts["model"] != "vjm" or model_opts["nuisance"]:  # vjm's JSON stays as it was
+            doc["model"], doc["nuisance"] = model_opts["model"], list(model_opts["nuisance"])
         if post.info.get("checks_skipped"):
             doc["checks_skipped"] = post.info["checks_skipped"]
     _emit(doc, as_json)
