@@ -135,6 +135,11 @@ def test_compare_prefers_the_generating_model(hd_data, tmp_path, capsys):
     code, text, err = run(["fit", str(table), "--method", "laplace", "--samples", "1000", "--chains", "1", "--compare", "vjm,hd"],
                           capsys)
     assert code == 0 and "preferred model: hd" in text
+    # one model's fit: named in the JSON; the (vjm) model checks say why they are skipped
+    code, out, err = run(["fit", str(table), "--method", "laplace", "--samples", "200", "--chains", "1", "--model", "hd", "--json"],
+                         capsys)
+    doc = json.loads(out)
+    assert code == 0 and doc["model"] == "hd" and doc["checks"] is None and "compared by LOO" in doc["checks_skipped"]
 
 
 def test_compare_on_ideal_data_does_not_prefer_a_richer_model():
