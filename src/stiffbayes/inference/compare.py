@@ -19,8 +19,11 @@ from stiffbayes.inference.models import MODELS, check_model
 
 __all__ = ["compare_models", "parse_models", "TIE_SE"]
 
-#: a model within this many standard errors (dse) of the best one ties with it
-TIE_SE = 1.0
+#: a model within this many standard errors (dse) of the best one ties with it. Two: on
+#: ideal data (experiments/model_compare.py) hd, nesting vjm, came out 4-6 elpd (1.3-1.6 dse)
+#: ahead in 2 of 5 replicates (the importance-resampled Laplace draws it is judged on
+#: repeat, p_loo is optimistic); on hd or links data the generating model leads by 4-5 dse
+TIE_SE = 2.0
 
 
 def parse_models(text) -> tuple:
