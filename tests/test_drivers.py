@@ -33,28 +33,12 @@ from stiffbayes.hardware import drivers
 from stiffbayes.hardware.config import HardwareConfig
 from stiffbayes.kinematics.robots import load_robot
 from stiffbayes.mechanics.sensors import WirePotentiometer, design_matrix
+from fake_rig import ANCHOR, L_WIRE, MASS, OFFSET, V_SUPPLY, wire_rig_head
 
 ROOT = Path(__file__).resolve().parents[1]
 RAW = "stiffbayes.testing.fake_ur:PlantForceRig"  # the fake's force rig, named as a raw spec
-ANCHOR, OFFSET, MASS = [0.9, 0.0, 0.3], [0.5, 0.0, 0.0], 1.904
-L_WIRE, V_SUPPLY = 1.524, 10.0
 
-RIG = """
-name = "driver-rig"
-robot = "ur5"
-[sensors.wire]
-type = "wire_potentiometer"
-anchor = {anchor}
-offset = {offset}
-sigma = 2e-6
-[loads.mass_1904g]
-type = "hanging_mass"
-mass = {mass}
-offset = {offset}
-[safety]
-box_lo = [-1.0, -1.0, 0.0]
-box_hi = [1.0, 1.0, 1.1]
-sigma_min = 0.05
+RIG = wire_rig_head("driver-rig") + """
 [hardware]
 robot = "ur"
 host = "{host}"

@@ -32,30 +32,13 @@ from stiffbayes.hardware.ur_pose import ur_pose_to_matrix
 from stiffbayes.testing.fake_serial import FakeSerialDevice, PoseWire
 from stiffbayes.testing.fake_ur import CONTROL_PORT, RTDE_PORT, control_request
 from stiffbayes.testing.fake_ur.client import _ports_free, _random_loopback
+from fake_rig import ANCHOR, L_WIRE, OFFSET, V_SUPPLY, wire_rig_head
 
 pytestmark = pytest.mark.slow
 
-ANCHOR = [0.9, 0.0, 0.3]
-OFFSET = [0.5, 0.0, 0.0]
-L_WIRE, V_SUPPLY = 1.524, 10.0
 STALE_AFTER = 0.25  # s: ur.URRobot's default at 125 Hz, max(0.25, 20 / 125)
 
-RIG = """
-name = "fake-cli-rig"
-robot = "ur5"
-[sensors.wire]
-type = "wire_potentiometer"
-anchor = {anchor}
-offset = {offset}
-sigma = 2e-6
-[loads.mass_1904g]
-type = "hanging_mass"
-mass = 1.904
-offset = {offset}
-[safety]
-box_lo = [-1.0, -1.0, 0.0]
-box_hi = [1.0, 1.0, 1.1]
-sigma_min = 0.05
+RIG = wire_rig_head("fake-cli-rig") + """
 [hardware]
 robot = "ur"
 host = "{host}"

@@ -37,30 +37,12 @@ from stiffbayes.mechanics.loads import HangingMass, wrench_base
 from stiffbayes.mechanics.sensors import WirePotentiometer, design_matrix
 from stiffbayes.testing.fake_serial import FakeSerialDevice, PoseWire
 from stiffbayes.testing.fake_ur import HOME_Q, FakeURController
+from fake_rig import ANCHOR, L_WIRE, MASS, OFFSET, V_SUPPLY, wire_rig_head
 
-ANCHOR = [0.9, 0.0, 0.3]
-OFFSET = [0.5, 0.0, 0.0]
-MASS = 1.904
 TOOL_MASS = 0.3
 LOAD = {"type": "hanging_mass", "mass": MASS, "offset": OFFSET}
-L_WIRE, V_SUPPLY = 1.524, 10.0
 
-RIG = """
-name = "fake-thesis-rig"
-robot = "ur5"
-[sensors.wire]
-type = "wire_potentiometer"
-anchor = {anchor}
-offset = {offset}
-sigma = 2e-6
-[loads.mass_1904g]
-type = "hanging_mass"
-mass = {mass}
-offset = {offset}
-[safety]
-box_lo = [-1.0, -1.0, 0.0]
-box_hi = [1.0, 1.0, 1.1]
-sigma_min = 0.05
+RIG = wire_rig_head("fake-thesis-rig") + """
 [hardware]
 robot = "ur"
 host = "{host}"
