@@ -1,6 +1,6 @@
 """CLI command of the design area: ``stiffbayes design``.
 
-``stiffbayes design post.nc --rig rig.toml [--n-candidates N] [--criterion A|D|eig|worst|task]
+``stiffbayes design post.nc --rig rig.toml [--n-candidates N] [--criterion A|D|eig|worst|worst_rel|task]
 [--seed S] [--n-draws S] [--no-refine] [--json]`` reads a posterior (netCDF written by
 :meth:`stiffbayes.inference.posterior.Posterior.to_netcdf`) and a rig (:func:`stiffbayes.campaign.rig.load_rig`),
 and prints the next experiment :func:`stiffbayes.design.proposals.next_experiment` proposes: the
@@ -20,7 +20,7 @@ from stiffbayes.errors import ConfigurationError
 
 __all__ = ["register", "design_command"]
 
-CRITERION_CHOICES = ("A", "D", "eig", "worst", "task")
+CRITERION_CHOICES = ("A", "D", "eig", "worst", "worst_rel", "task")
 
 
 def _positive_int(value: int, name: str) -> int:
@@ -37,7 +37,7 @@ def design_command(
     posterior: str = typer.Argument(..., help="Posterior netCDF file (stiffbayes fit ... --out post.nc)."),
     rig: str = typer.Option(..., "--rig", help="Rig TOML: robot, sensors, load cases, safety envelope (examples/rig_sim.toml)."),
     n_candidates: int = typer.Option(2000, "--n-candidates", help="Random safe poses to score (each with every load case)."),
-    criterion: str = typer.Option("A", "--criterion", help="A | D | eig | worst | task."),
+    criterion: str = typer.Option("A", "--criterion", help="A | D | eig | worst | worst_rel | task."),
     seed: int = typer.Option(0, "--seed", help="Seed of the candidate poses and the draw subset."),
     n_draws: int = typer.Option(64, "--n-draws", help="Posterior draws the linearised criteria average over."),
     refine: bool = typer.Option(True, "--refine/--no-refine", help="Polish the best candidates by gradient through the kinematics."),
