@@ -55,7 +55,7 @@ def test_design_json_and_text(capsys, post_nc):
 @pytest.mark.parametrize(
     "args,needle",
     [
-        (["--criterion", "E"], "option --criterion: must be one of A, D, eig, worst, task"),
+        (["--criterion", "E"], "option --criterion: must be one of A, D, eig, worst, worst_rel, task"),
         (["--n-candidates", "0"], "option --n-candidates: must be a positive integer"),
         (["--n-candidates", "many"], "stiffbayes design:"),
         (["--rig", "/nonexistent/rig.toml"], "/nonexistent/rig.toml: rig file not found"),
