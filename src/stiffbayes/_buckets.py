@@ -21,11 +21,11 @@ MIN_BUCKET = 64
 MAX_BUCKET = 16384
 
 
-def bucket(n: int, minimum: int = MIN_BUCKET) -> int:
+def bucket(n: int, minimum: int = MIN_BUCKET, maximum: int | None = MAX_BUCKET) -> int:
     """The bucket of a batch of ``n`` rows: the next power of two >= max(n, minimum), or
-    ``n`` itself above :data:`MAX_BUCKET`."""
+    ``n`` itself above ``maximum`` (:data:`MAX_BUCKET`; None: always a power of two)."""
     n = max(int(n), 1)
-    if n > MAX_BUCKET:
+    if maximum is not None and n > maximum:
         return n
     m = max(n, int(minimum))
     return 1 << (m - 1).bit_length()

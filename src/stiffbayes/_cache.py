@@ -27,6 +27,7 @@ float64 (deflections of 1e-5 m on 1 m poses).
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import os
 import platform
@@ -106,9 +107,16 @@ def _versions() -> str:
     return "-".join(out)
 
 
+@functools.cache
+def _folder_name() -> str:
+    # versions, CPU and kernel do not change within a process: read /proc/cpuinfo and hash
+    # the kernel once, not at every new traced program (stiffbayes._traces asks per key)
+    return f"{_versions()}-cpu{_cpu_fingerprint()}-k{_kernel_hash()}"
+
+
 def cache_dir() -> Path:
     """The folder this process's executables go to: ``cache_root()/<versions>-cpu<fp>-k<hash>``."""
-    return cache_root() / f"{_versions()}-cpu{_cpu_fingerprint()}-k{_kernel_hash()}"
+    return cache_root() / _folder_name()
 
 
 def _warn_once(message: str) -> None:

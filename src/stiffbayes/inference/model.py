@@ -46,7 +46,7 @@ import numpy as np
 import numpyro
 import numpyro.distributions as dist
 
-from stiffbayes._buckets import MIN_BUCKET
+from stiffbayes._buckets import MIN_BUCKET, bucket
 from stiffbayes.errors import ConfigurationError, DataError
 from stiffbayes.inference.priors import Prior
 
@@ -78,8 +78,7 @@ _HALFNORMAL_MEDIAN = 0.6744897501960817
 def bucket_size(m: int, minimum: int = _MIN_BUCKET) -> int:
     """Padded length for ``m`` rows: the next power of two, at least ``minimum``
     (:func:`stiffbayes._buckets.bucket` without its upper limit: a fit's rows are always padded)."""
-    m = max(int(m), 1)
-    return max(int(minimum), 1 << (m - 1).bit_length())
+    return bucket(m, minimum, maximum=None)
 
 
 class _Names(tuple):
