@@ -204,6 +204,8 @@ def test_store_keeps_checks_and_migrates_a_version_1_store(tmp_path):
     # make it a version-1 store (no fit.checks) with a fit in it
     con = sqlite3.connect(path)
     con.execute("ALTER TABLE fit DROP COLUMN checks")
+    for col in ("measured_wrench", "wrench_sd", "batch", "batch_order"):  # version 3's columns
+        con.execute(f"ALTER TABLE experiment DROP COLUMN {col}")
     con.execute("PRAGMA user_version=1")
     con.commit()
     con.close()
@@ -213,7 +215,9 @@ def test_store_keeps_checks_and_migrates_a_version_1_store(tmp_path):
         got = st.fits()
     assert got[1]["checks"] == {"misfit": True, "outliers": [3], "ppc_p": None}
     con = sqlite3.connect(path)
-    assert con.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION == 2
+    assert con.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION == 3
+    cols = {r[1] for r in con.execute("PRAGMA table_info(experiment)")}
+    assert {"measured_wrench", "wrench_sd", "batch", "batch_order"} <= cols
     con.close()
 
 

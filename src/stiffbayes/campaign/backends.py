@@ -22,7 +22,7 @@ from stiffbayes.hardware.drivers import check_driver, check_stored_drivers, reso
 from stiffbayes.hardware.guard import ExperimentSensor, GuardedRobot
 from stiffbayes.hardware.prompts import ForceRigLoadHandler, PromptLoadHandler
 
-__all__ = ["build_backends", "check_rig_drivers", "check_store_drivers", "make_backends", "register_hardware"]
+__all__ = ["build_backends", "check_rig_drivers", "check_store_drivers", "make_backends", "open_instrument", "register_hardware"]
 
 #: hardware kinds (``[hardware] robot = ...``) -> factory(config, home) -> Backends
 _HARDWARE: dict[str, Callable] = {}
@@ -85,6 +85,8 @@ def check_rig_drivers(config, hw: HardwareConfig | None = None) -> None:
     hw = hw or HardwareConfig.from_rig(cfg.rig)
     if hw.force_rig is not None:
         check_driver(hw.force_rig["driver"], f"{hw.where} [hardware.force_rig]", allow=cfg.allowed_drivers)
+    for name, table in hw.sensors.items():
+        check_driver(table.get("driver", "serial"), f"{hw.where} [hardware.sensors.{name}]", allow=cfg.allowed_drivers)
 
 
 def check_store_drivers(store_path) -> None:
@@ -105,6 +107,34 @@ def check_store_drivers(store_path) -> None:
     recorded = cfg.get("allowed_drivers") if isinstance(cfg, dict) else None
     check_stored_drivers(rig.get("hardware") if isinstance(rig, dict) else None, f"{store_path}: campaign rig",
                          recorded=tuple(r for r in recorded if isinstance(r, str)) if isinstance(recorded, list) else ())
+
+
+def open_instrument(name: str, table: dict, model, where: str, *, allow=()):
+    """Open the instrument of rig sensor ``name`` from its ``[hardware.sensors.<name>]`` table.
+
+    ``driver`` (default ``"serial"``) is looked up by :func:`resolve_driver`; the driver
+    is a class (or factory) with ``from_config(table, *, where, open)`` -> an object
+    with ``read() -> (m,)`` (SI, the rig sensor's m components, samples taken after the
+    call began), ``close()`` and ``n_components``. The instrument's ``n_components`` must
+    be the rig sensor model's (``model``). Raises ConfigurationError / HardwareError
+    (one line naming the table); nothing is left open when it fails.
+    """
+    t = dict(table)
+    driver = t.pop("driver", "serial")
+    w = f"{where} [hardware.sensors.{name}]"
+    factory = resolve_driver(driver, w, allow=allow)
+    build = getattr(factory, "from_config", None)
+    if build is None:
+        raise ConfigurationError(f"{w}: driver {driver!r} has no from_config(table, where=, open=) (a sensor driver)")
+    inst = build(t, where=f"{where} sensor {name!r}", open=True)
+    m = int(getattr(inst, "n_components", 1))
+    if m != int(model.n_components):
+        try:
+            inst.close()
+        finally:
+            raise ConfigurationError(f"{w}: driver {driver!r} reads {m} component(s) but rig sensor {name!r} "
+                                     f"({model.kind}) has {model.n_components}")
+    return inst
 
 
 def build_backends(config, home=None, *, armed: bool = True, confirmed: bool = False, confirm=None, prompt=None, out=None):
@@ -136,9 +166,8 @@ def build_backends(config, home=None, *, armed: bool = True, confirmed: bool = F
     opened = []
     try:
         serials = {}
-        SerialSensor = resolve_driver("serial", f"{hw.where} [hardware.sensor]") if hw.sensors else None  # noqa: N806
         for name, table in hw.sensors.items():
-            serials[name] = SerialSensor.from_config(table, where=f"{hw.where} sensor {name!r}", open=True)
+            serials[name] = open_instrument(name, table, rig.sensors[name], hw.where, allow=cfg.allowed_drivers)
             opened.append(serials[name])
         driver = None
         if hw.load_handler == "automatic":

@@ -25,7 +25,13 @@ Tables
                posterior_path (or NULL), created, checks (JSON of the fit's model
                checks, :mod:`stiffbayes.inference.checks`, or NULL; since version 2).
 
-Versions: 1 (the first), 2 (``fit.checks``). Opening a store of an older version
+Since version 3 the ``experiment`` row also has: measured_wrench (JSON [f; m] the
+force meter measured under the load, N and Nm, base frame, or NULL when the load
+was taken at its nominal ``wrench``), wrench_sd (JSON (6,) standard deviations of
+that measurement, or NULL), batch (the id of the load batch the experiment was
+planned in, or NULL) and batch_order (its place in the batch's route, or NULL).
+
+Versions: 1 (the first), 2 (``fit.checks``), 3 (measured loads, batches). Opening a store of an older version
 applies the statements of :data:`MIGRATIONS` in one transaction (nullable columns
 only: an old store's rows stay as they were).
 
@@ -60,9 +66,13 @@ __all__ = [
 ]
 
 #: schema version written to ``PRAGMA user_version``
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 #: version -> the statements that bring a store of that version to the next one
-MIGRATIONS = {1: ("ALTER TABLE fit ADD COLUMN checks TEXT",)}
+MIGRATIONS = {
+    1: ("ALTER TABLE fit ADD COLUMN checks TEXT",),
+    2: ("ALTER TABLE experiment ADD COLUMN measured_wrench TEXT", "ALTER TABLE experiment ADD COLUMN wrench_sd TEXT",
+        "ALTER TABLE experiment ADD COLUMN batch INTEGER", "ALTER TABLE experiment ADD COLUMN batch_order INTEGER"),
+}
 #: ``PRAGMA application_id`` of a stiffbayes store ("SBST")
 APPLICATION_ID = 0x53425354
 EXPERIMENT_STATUSES = ("planned", "measured", "failed", "refused")
@@ -94,7 +104,11 @@ CREATE TABLE experiment (
     score REAL,
     planned_at TEXT NOT NULL,
     updated_at TEXT NOT NULL,
-    measured_at TEXT
+    measured_at TEXT,
+    measured_wrench TEXT,
+    wrench_sd TEXT,
+    batch INTEGER,
+    batch_order INTEGER
 );
 CREATE TABLE reading (
     id INTEGER PRIMARY KEY AUTOINCREMENT,

@@ -77,6 +77,12 @@ class Backends:
     is_real : True for hardware (then nothing moves unless the campaign is armed)
     truth : (n,) true stiffness for a simulation (the ``oracle`` strategy), else None
     close : callable releasing everything
+    force_meter : None (loads are taken at their nominal wrench), or an object that
+        measures the applied load: ``zero()`` (called with the arm settled, unloaded,
+        just before the load goes on) and ``read() -> (wrench (6,), sd (6,))`` ([f; m] at
+        the TCP, base frame, N and N m, and the standard deviation of each component;
+        called after the load is on and the arm settled). The loop stores both in the
+        experiment's ``measured_wrench`` / ``wrench_sd`` (store schema 3).
     """
 
     robot: object
@@ -85,3 +91,4 @@ class Backends:
     is_real: bool
     truth: np.ndarray | None = None
     close: Callable[[], None] = lambda: None
+    force_meter: object | None = None

@@ -60,11 +60,24 @@ def _num(d, key, where, default, *, lo=None, positive=True, integer=False, upper
 
 
 def _serial_table(table, where: str) -> dict:
+    """A sensor's ``[hardware.sensors.<name>]`` table, validated as far as possible without importing.
+
+    ``driver`` (default ``"serial"``) names the instrument's driver (an installed entry
+    point of :data:`stiffbayes.hardware.drivers.GROUP`, or a raw ``module:callable``
+    allowed on the command line). The serial driver's keys are checked here; another
+    driver's keys are checked by its ``from_config(..., open=False)`` when the backends
+    are built (:func:`stiffbayes.campaign.backends.build_backends`), before anything connects.
+    """
     from stiffbayes.hardware.serial_sensor import SerialSensor
 
     if not isinstance(table, dict):
         raise ConfigurationError(f"{where}: expected a table, got {type(table).__name__}")
     t = dict(table)
+    driver = t.get("driver", "serial")
+    check_driver_syntax(driver, where)
+    if driver != "serial":
+        return t
+    t.pop("driver", None)
     if "baud" in t:
         if "baudrate" in t:
             raise ConfigurationError(f"{where}: give 'baud' or 'baudrate', not both")
@@ -87,7 +100,8 @@ class HardwareConfig:
     tool_mass, tool_cog : mounted tool [kg], its centre of gravity in the flange frame [m]
     load_handler : "operator" | "automatic"
     prompt_timeout_s, recover_timeout_s, max_recoveries : operator and fault handling
-    sensors : dict rig-sensor name -> serial table (``SerialSensor.from_config`` keys)
+    sensors : dict rig-sensor name -> its instrument table: a serial table (``SerialSensor.from_config``
+        keys, no ``driver`` key) or a table with ``driver`` (another instrument's driver and its keys)
     force_rig : the ``[hardware.force_rig]`` table, or None; its ``driver`` is an entry-point name
         (or a raw ``module:callable`` used only with ``--allow-driver``, :mod:`stiffbayes.hardware.drivers`)
     where : where the table came from (for messages)
@@ -195,9 +209,10 @@ class HardwareConfig:
             if name not in sensors:
                 raise ConfigurationError(f"{where}: rig sensor {name!r} has no serial device: add a [hardware.sensor] "
                                          f"(or [hardware.sensors.{name}]) table with its port")
-            if int(model.n_components) != 1:
+            if "driver" not in sensors[name] and int(model.n_components) != 1:
                 raise ConfigurationError(f"{where}: rig sensor {name!r} ({model.kind}) has {model.n_components} components; "
-                                         "a serial displacement sensor reads one (wire_potentiometer, dial_gauge)")
+                                         "a serial displacement sensor reads one (wire_potentiometer, dial_gauge); "
+                                         "a tracker needs its driver (key 'driver')")
         force_rig = None
         if "force_rig" in hw:
             force_rig = hw["force_rig"]

@@ -158,7 +158,7 @@ class ExperimentSensor:
     def __init__(self, serial, guard: GuardedRobot, name: str, experiment: int):
         self.serial, self.guard, self.name, self.experiment = serial, guard, name, int(experiment)
         self.epoch = guard.epoch()
-        self.n_components = 1
+        self.n_components = int(getattr(serial, "n_components", 1))
         self.n_reads = 0
 
     def _interrupted(self, what: str, cause: BaseException | None = None) -> MeasurementInterrupted:
