@@ -35,7 +35,8 @@ named, and with none the numbers are the ideal simulator's bit for bit)
     torques), which every sensor but the link-side encoders sees; fixture errors
     (each named sensor's true offset / anchor / axis and each load case's true
     attachment point, drawn once per rig from the tolerances); load errors (true
-    force = nominal × (1 + ε) per application); a linear baseline drift of each
+    force = nominal × (1 + ε) per application, a pulley's loss up to ``pull_loss``, a
+    load case's calibration error); a linear baseline drift of each
     sensor in the simulated clock (``clock_s``: ``move_time_s`` per move,
     ``load_time_s`` per load change); rare gross outliers. The effect streams are
     seeded apart from the noise streams. :attr:`SimulatedRobot.truth` holds what was
@@ -54,6 +55,7 @@ import numpy as np
 
 from stiffbayes.errors import ConfigurationError, HardwareError, SafetyError
 from stiffbayes.hardware.sim_effects import effects_from_dict
+from stiffbayes.hardware.sim_force import SimulatedForceMeter  # re-exported: the rig's F/T meter
 from stiffbayes.kinematics.chain import fk
 from stiffbayes.kinematics.robot import Robot
 from stiffbayes.mechanics.elastostatics import deflection_exact
@@ -71,7 +73,7 @@ from stiffbayes.mechanics.sensors import (
     rotvec_from_matrix,
 )
 
-__all__ = ["SimulatedRobot", "SimulatedSensor"]
+__all__ = ["SimulatedRobot", "SimulatedSensor", "SimulatedForceMeter"]
 
 
 class SimulatedRobot:
@@ -189,9 +191,11 @@ class SimulatedRobot:
 
     def _make_true_load(self, load):
         fx, fix = self._fx, self._fixture
-        sd, bias = fx.get("load_error_sd", 0.0), fx.get("pull_bias", 0.0) if isinstance(load, ForcePull) else 0.0
+        pull = isinstance(load, ForcePull)
+        sd, bias = fx.get("load_error_sd", 0.0), fx.get("pull_bias", 0.0) if pull else 0.0
+        loss, case_sd = fx.get("pull_loss", 0.0) if pull else 0.0, fx.get("load_case_error_sd", 0.0)
         off_sd = fix.get("load_offset_sd", 0.0)
-        if not (sd or bias or off_sd):
+        if not (sd or bias or off_sd or loss or case_sd):
             return load
         offset = np.asarray(load.offset_tool)
         if off_sd:
@@ -200,6 +204,10 @@ class SimulatedRobot:
                 self._truth["load_offsets"][key] = (offset + self._named_rng(0x10AD, key).normal(0.0, off_sd, 3)).tolist()
             offset = np.asarray(self._truth["load_offsets"][key])
         factor = 1.0 + bias + (self._fx_rng.normal(0.0, sd) if sd else 0.0)
+        if loss:  # friction over the pulley: a loss in [0, pull_loss) per application
+            factor -= self._fx_rng.uniform(0.0, loss)
+        if case_sd:  # the case's calibration error (a mass that is not what its label says): once per label
+            factor += float(self._named_rng(0xCA5E, load.label).normal(0.0, case_sd))
         self._truth["load_factors"].append((load.label, factor))
         if isinstance(load, HangingMass):
             return HangingMass(float(load.mass) * factor, offset, label=load.label)
@@ -377,6 +385,10 @@ class SimulatedRobot:
     def spawn_seed(self) -> np.random.SeedSequence:
         """A fresh, deterministic child seed of this rig (for sensors)."""
         return self._seeds.spawn(1)[0]
+
+    def force_meter(self, sigma_force=3.5, sigma_moment=0.2, *, seed=None) -> SimulatedForceMeter:
+        """A :class:`SimulatedForceMeter` measuring the true applied wrench on this rig."""
+        return SimulatedForceMeter(self, sigma_force, sigma_moment, seed=seed)
 
     def sensor(self, sensor, *, seed=None, sigma=None, name=None) -> "SimulatedSensor":
         """A :class:`SimulatedSensor` reading ``sensor`` on this rig."""

@@ -23,6 +23,10 @@ key                     meaning
                         nominal one
 ``load_error_sd``       sd of ε in true force = nominal × (1 + ε), drawn per application
 ``pull_bias``           mean of ε for force pulls (a cable over a pulley loses to friction: < 0)
+``pull_loss``           largest friction loss of a force pull: true force = nominal × (1 − λ),
+                        λ ~ U(0, pull_loss) per application (e.g. 0.05: up to 5 % lost)
+``load_case_error_sd``  sd of a load case's own calibration error ε_c (a hanging mass that
+                        is not its label's mass), drawn once per load label: × (1 + ε_c)
 ``drift_per_s``         sd of each sensor component's baseline drift rate, in units of the
                         sensor's σ per second (drawn once per sensor); the simulated clock runs
                         ``move_time_s`` per move and ``load_time_s`` per load change
@@ -65,8 +69,8 @@ from stiffbayes.errors import ConfigurationError
 __all__ = ["EFFECT_KEYS", "effects_from_dict", "realistic_effects", "merge_effects", "ARCMIN"]
 
 ARCMIN = math.pi / (180.0 * 60.0)
-EFFECT_KEYS = ("harmonic_drive", "hysteresis", "links", "fixture", "load_error_sd", "pull_bias", "drift_per_s",
-               "outlier_rate", "outlier_sd", "move_time_s", "load_time_s")
+EFFECT_KEYS = ("harmonic_drive", "hysteresis", "links", "fixture", "load_error_sd", "pull_bias", "pull_loss",
+               "load_case_error_sd", "drift_per_s", "outlier_rate", "outlier_sd", "move_time_s", "load_time_s")
 _HD_KEYS = ("k1", "k2", "k3", "t1", "t2", "width")
 _FIXTURE_SDS = ("offset_sd", "anchor_sd", "axis_sd")
 _TUBE_KEYS = {"joint", "outer_d", "inner_d", "length", "e", "nu"}
@@ -273,6 +277,8 @@ def effects_from_dict(d, robot, k_true, where: str = "argument 'effects'") -> di
             out[key] = _fixture(v, where)
         elif key == "pull_bias":
             out[key] = _num(v, key, where, lo=-0.5, hi=0.5)
+        elif key == "pull_loss":
+            out[key] = _num(v, key, where, lo=0, hi=0.5)
         elif key == "outlier_rate":
             out[key] = _num(v, key, where, lo=0, hi=1)
         else:  # sds, drift, times
