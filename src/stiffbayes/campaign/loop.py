@@ -194,8 +194,11 @@ class _Proposer:
                 return None
             pool = pool[np.resize(keep, len(pool))]
         plan = s.strategy == "plan"
+        from stiffbayes.inference.models import LOAD_FACTOR_SD  # the fit's load-factor prior: the design marginalises it too
+
         prop = next_experiment(draws, rig, criterion=s.criterion, n_draws=s.n_draws, seed=s.seed * 100003 + step,
-                               refine=s.refine and not excluded and not plan, candidates=pool, target=s.target, prob=s.prob, plan=plan)
+                               refine=s.refine and not excluded and not plan, candidates=pool, target=s.target, prob=s.prob, plan=plan,
+                               load_sd=LOAD_FACTOR_SD if "loads" in s.nuisance and s.criterion != "eig" else 0.0)
         tag = {"adaptive": s.criterion, "plan": "plan"}.get(s.strategy, f"oracle-{s.criterion}")
         near = int(np.argmin(np.sum((self.pool - prop.q) ** 2, axis=1)))  # the candidate it came from (or was refined from)
         return PlannedExperiment(np.asarray(prop.q), int(prop.load_index), tag, float(prop.score), prop.why, pool_index=near)

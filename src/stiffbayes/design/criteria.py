@@ -40,6 +40,21 @@ each draw with its own G_s; Σ is the covariance of all draws)
   with H_t = J_v(q_t) diag(J(q_t)ᵀ w_t), G_t = −H_t diag(x_s):
   tr(G_t Σ G_tᵀ) − tr(G_t Σ' G_tᵀ) = tr(S_s⁻¹ G̃ Σ G_tᵀ G_t Σ G̃ᵀ)  [m²].
 
+Nuisance marginalised (issue 12): a load whose true size differs from its nominal
+one by a per-application factor (1 + ε), ε ~ N(0, s_L²) (the ``loads`` nuisance of
+:mod:`stiffbayes.inference.models`, or a measured load's relative uncertainty), makes
+the reading y = (1 + ε) H x + noise. The new experiment's ε is a nuisance parameter of
+its own; augmenting θ with it, G_aug = [G_s, μ_s] (μ_s = H x_s, the predicted
+reading), Σ_aug = diag(Σ, s_L²), and taking the criterion on the stiffness block of
+the updated covariance gives the same formulas with
+
+.. math:: S_s = I + \tilde G_s \Sigma \tilde G_s^T + s_L^2\, \tilde\mu_s \tilde\mu_s^T,
+          \qquad \tilde\mu_s = R^{-1/2} H x_s
+
+(the stiffness block of the Woodbury update), and for ``D`` the mutual information
+of y and θ with ε integrated out: ½ log det S_s − ½ log(1 + s_L² |μ̃_s|²).
+``load_sd`` = s_L (default 0: the nominal loads are exact, today's criteria).
+
 All linearised criteria reduce to traces and log-determinants of M×M matrices
 G̃ Q_s G̃ᵀ = H̃ (D_s Q D_s) H̃ᵀ, so H̃ = R^{-1/2} H is computed once per candidate
 (the Jacobians do not depend on the draws; draws only scale its columns) and the
@@ -298,9 +313,10 @@ class _Context(eqx.Module):
     v_q: jnp.ndarray
     w: jnp.ndarray
     t2: jnp.ndarray  # (n,) target variances s_j² of criterion "worst_rel"
+    load_var: jnp.ndarray  # () s_L², variance of the new experiment's load factor (0: nominal loads exact)
 
 
-def _context(kind: str, draws: np.ndarray, cov: np.ndarray, task_h=None, target_sd=None) -> _Context:
+def _context(kind: str, draws: np.ndarray, cov: np.ndarray, task_h=None, target_sd=None, load_sd: float = 0.0) -> _Context:
     x = np.exp(-draws)
     sig_s = x[:, :, None] * cov[None] * x[:, None, :]
     if kind == "task":
@@ -312,8 +328,11 @@ def _context(kind: str, draws: np.ndarray, cov: np.ndarray, task_h=None, target_
     if target_sd is None:
         target_sd = target_log_sd(0.10)
     t2 = np.broadcast_to(np.asarray(target_sd, dtype=np.float64), (cov.shape[0],)) ** 2
+    ls = float(load_sd)
+    if not (np.isfinite(ls) and ls >= 0.0):
+        raise ConfigurationError(f"argument 'load_sd': must be a number >= 0 (sd of the load factor), got {load_sd!r}")
     return _Context(x=jnp.asarray(x), cov=jnp.asarray(cov), v_sig=jnp.asarray(_pack(sig_s)), v_q=jnp.asarray(_pack(q_s)), w=jnp.asarray(w),
-                    t2=jnp.asarray(t2))
+                    t2=jnp.asarray(t2), load_var=jnp.asarray(ls * ls))
 
 
 def _eval_h(kind: str, h, ctx: _Context):
@@ -326,10 +345,11 @@ def _eval_h(kind: str, h, ctx: _Context):
     else:
         k1 = _packed_quadratic(h, ctx.v_sig)  # (P, S, X)
     pairs = _pairs(m)
-    entries = {pq: k1[i] + (1.0 if pq[0] == pq[1] else 0.0) for i, pq in enumerate(pairs)}
+    mu = jnp.einsum("xai,si->asx", h, ctx.x)  # (M, S, X) whitened predicted readings μ̃_s = R^{-1/2} H x_s
+    entries = {pq: k1[i] + (1.0 if pq[0] == pq[1] else 0.0) + ctx.load_var * mu[pq[0]] * mu[pq[1]] for i, pq in enumerate(pairs)}
     inv, logdet = _packed_inverse_logdet(entries, m)
-    if kind == "D":
-        return 0.5 * jnp.mean(logdet, axis=0)
+    if kind == "D":  # I(y; θ) with the load factor integrated out
+        return 0.5 * jnp.mean(logdet - jnp.log1p(ctx.load_var * jnp.sum(mu * mu, axis=0)), axis=0)
     if kind in ("A", "task"):
         tr = sum((1.0 if a == b else 2.0) * inv[(a, b)] * k2[i] for i, (a, b) in enumerate(pairs))
         return jnp.mean(tr, axis=0)
@@ -417,13 +437,13 @@ def _padded(qa: np.ndarray) -> jnp.ndarray:
     return jnp.asarray(pad_rows(qa, bucket(qa.shape[0])))
 
 
-def _linear(kind, draws, robot, sensors, q, loads, cov, batch_size, task_h=None, target_sd=None):
+def _linear(kind, draws, robot, sensors, q, loads, cov, batch_size, task_h=None, target_sd=None, load_sd: float = 0.0):
     d, sens, _, qa, force, offset, c = _prepare(draws, robot, sensors, q, loads, cov)
-    ctx = _context(kind, d, c, task_h, target_sd)
+    ctx = _context(kind, d, c, task_h, target_sd, load_sd)
     return np.asarray(_linear_scores(kind, robot, sens, force, offset, _padded(qa), ctx, int(batch_size)))[: qa.shape[0]]
 
 
-def criterion_a(draws, robot, sensors, q, loads, *, cov=None, batch_size: int = 128):
+def criterion_a(draws, robot, sensors, q, loads, *, cov=None, batch_size: int = 128, load_sd: float = 0.0):
     r"""A-optimality: expected reduction of Σ_j Var(log k_j), shape (C, L).
 
     .. math:: \overline{\operatorname{tr}\Sigma - \operatorname{tr}\Sigma'_s}
@@ -431,27 +451,29 @@ def criterion_a(draws, robot, sensors, q, loads, *, cov=None, batch_size: int = 
               (I + \tilde G_s \Sigma \tilde G_s^T)^{-1} \tilde G_s \Sigma\big)
 
     (Woodbury form of Σ' = (Σ⁻¹ + Gᵀ R⁻¹ G)⁻¹; G_s = −H diag(exp(−θ_s)), H of
-    seed 000 eq. 97). ``cov``: Σ (default: covariance of ``draws``).
+    seed 000 eq. 97). ``cov``: Σ (default: covariance of ``draws``). ``load_sd``: sd of the
+    new experiment's load factor, marginalised (module docstring; 0 = nominal loads exact).
     """
-    return _linear("A", draws, robot, sensors, q, loads, cov, batch_size)
+    return _linear("A", draws, robot, sensors, q, loads, cov, batch_size, load_sd=load_sd)
 
 
-def criterion_d(draws, robot, sensors, q, loads, *, cov=None, batch_size: int = 128):
+def criterion_d(draws, robot, sensors, q, loads, *, cov=None, batch_size: int = 128, load_sd: float = 0.0):
     r"""D-optimality / linearised EIG, shape (C, L) [nats].
 
     .. math:: \frac1S \sum_s \tfrac12 \log\det\big(I + R^{-1/2} G_s \Sigma G_s^T R^{-1/2}\big)
 
-    the mutual information between θ and y of the linear-Gaussian model at draw s.
+    the mutual information between θ and y of the linear-Gaussian model at draw s (with
+    ``load_sd`` > 0, of the model whose load factor is integrated out: module docstring).
     """
-    return _linear("D", draws, robot, sensors, q, loads, cov, batch_size)
+    return _linear("D", draws, robot, sensors, q, loads, cov, batch_size, load_sd=load_sd)
 
 
-def criterion_worst(draws, robot, sensors, q, loads, *, cov=None, batch_size: int = 128):
+def criterion_worst(draws, robot, sensors, q, loads, *, cov=None, batch_size: int = 128, load_sd: float = 0.0):
     r"""Worst-joint criterion: reduction of max_j Var(log k_j), shape (C, L).
 
     .. math:: \frac1S \sum_s \big(\max_j \Sigma_{jj} - \max_j \Sigma'_{s,jj}\big)
     """
-    return _linear("worst", draws, robot, sensors, q, loads, cov, batch_size)
+    return _linear("worst", draws, robot, sensors, q, loads, cov, batch_size, load_sd=load_sd)
 
 
 def target_log_sd(target: float, prob: float = 0.95) -> float:
@@ -467,7 +489,8 @@ def target_log_sd(target: float, prob: float = 0.95) -> float:
     return float(np.arcsinh(float(target)) / NormalDist().inv_cdf(0.5 * (1.0 + float(prob))))
 
 
-def criterion_worst_rel(draws, robot, sensors, q, loads, *, cov=None, target: float = 0.10, prob: float = 0.95, batch_size: int = 128):
+def criterion_worst_rel(draws, robot, sensors, q, loads, *, cov=None, target: float = 0.10, prob: float = 0.95, batch_size: int = 128,
+                        load_sd: float = 0.0):
     r"""The stopping rule's criterion: reduction of the smooth worst relative width, shape (C, L).
 
     .. math:: \varphi(\Sigma) = \frac1\beta \log\Big(1 + \sum_j \big(\Sigma_{jj} / s^2\big)^{\beta/2}\Big),
@@ -480,7 +503,7 @@ def criterion_worst_rel(draws, robot, sensors, q, loads, *, cov=None, target: fl
     from the target dominates (the rule stops on the worst joint), joints already
     inside it add almost nothing.
     """
-    return _linear("worst_rel", draws, robot, sensors, q, loads, cov, batch_size, target_sd=target_log_sd(target, prob))
+    return _linear("worst_rel", draws, robot, sensors, q, loads, cov, batch_size, target_sd=target_log_sd(target, prob), load_sd=load_sd)
 
 
 def _task_matrix(robot, task) -> np.ndarray:
@@ -495,7 +518,7 @@ def _task_matrix(robot, task) -> np.ndarray:
     return jac[:3] * (jac.T @ wt)[None, :]
 
 
-def criterion_task(draws, robot, sensors, q, loads, *, task=None, cov=None, batch_size: int = 128):
+def criterion_task(draws, robot, sensors, q, loads, *, task=None, cov=None, batch_size: int = 128, load_sd: float = 0.0):
     r"""Task criterion (after Klimchik & Pashkevich), shape (C, L) [m²].
 
     Expected reduction of the predicted variance of the TCP deflection at the task
@@ -507,7 +530,7 @@ def criterion_task(draws, robot, sensors, q, loads, *, task=None, cov=None, batc
 
     ``task``: a :class:`stiffbayes.campaign.rig.Task` (or a (q, wrench) tuple).
     """
-    return _linear("task", draws, robot, sensors, q, loads, cov, batch_size, task_h=_task_matrix(robot, task))
+    return _linear("task", draws, robot, sensors, q, loads, cov, batch_size, task_h=_task_matrix(robot, task), load_sd=load_sd)
 
 
 def criterion_eig(draws, robot, sensors, q, loads, *, n_outer: int = EIG_OUTER, n_inner: int = EIG_INNER, seed: int = 0, return_se: bool = False, batch_size: int = 16, cov=None):
@@ -568,16 +591,16 @@ def get_criterion(name: str, *, rig=None, **context) -> Callable:
     return functools.partial(CRITERIA[name], **context) if context else CRITERIA[name]
 
 
-def variance_reduction(draws, robot, sensors, q, loads, *, cov=None, batch_size: int = 128) -> np.ndarray:
+def variance_reduction(draws, robot, sensors, q, loads, *, cov=None, batch_size: int = 128, load_sd: float = 0.0) -> np.ndarray:
     r"""Expected reduction of each Var(log k_j), shape (C, L, n) (linearised, draw-averaged).
 
     .. math:: \frac1S \sum_s \operatorname{diag}\big(\Sigma \tilde G_s^T
               (I + \tilde G_s \Sigma \tilde G_s^T)^{-1} \tilde G_s \Sigma\big)
 
-    Summed over j it is criterion A.
+    Summed over j it is criterion A (``load_sd``: as there).
     """
     d, sens, _, qa, force, offset, c = _prepare(draws, robot, sensors, q, loads, cov)
-    ctx = _context("A", d, c)
+    ctx = _context("A", d, c, load_sd=load_sd)
     return np.asarray(_linear_scores("reduction", robot, sens, force, offset, _padded(qa), ctx, int(batch_size)))[: qa.shape[0]]
 
 

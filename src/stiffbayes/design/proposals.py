@@ -270,7 +270,7 @@ def _refine_program(kind: str, max_steps: int):
 
 
 def refine_candidates(kind: str, draws, robot, sensors, q0, loads, load_index, envelope, *, cov=None, task=None, radius: float = 0.3, max_steps: int = 40,
-                      target_sd=None):
+                      target_sd=None, load_sd: float = 0.0):
     r"""Gradient refinement of candidates (C, n) each with its load (C,), through the kinematics.
 
     Maximises the linearised criterion ``kind`` (``"eig"`` is refined through its
@@ -294,7 +294,7 @@ def refine_candidates(kind: str, draws, robot, sensors, q0, loads, load_index, e
     q0 = _candidates(q0, n)
     force, offset = _load_arrays(robot, loads)
     c = posterior_covariance(d, cov)
-    ctx = _context(lin_kind, d, c, _task_matrix(robot, task) if lin_kind == "task" else None, target_sd)
+    ctx = _context(lin_kind, d, c, _task_matrix(robot, task) if lin_kind == "task" else None, target_sd, load_sd)
     margin = float(envelope.joint_margin) + 1e-9
     lo = np.maximum(np.asarray(robot.lower) + margin, q0 - radius)
     hi = np.minimum(np.asarray(robot.upper) - margin, q0 + radius)
@@ -376,6 +376,7 @@ def next_experiment(
     target: float = 0.10,
     prob: float = 0.95,
     plan: bool = False,
+    load_sd: float = 0.0,
 ) -> Proposal:
     """Propose the next (pose, load) for a rig given the current posterior.
 
@@ -398,6 +399,9 @@ def next_experiment(
         ``n_draws`` draws); the proposal is its candidate of largest weight, and
         ``plan_q``/``plan_load_index``/``plan_weights`` expose the plan (``criterion``
         is then ignored and reported as "plan"; no refinement)
+    load_sd : sd of each experiment's load factor (1 + ε), marginalised in the linearised
+        criteria (:mod:`stiffbayes.design.criteria`; the campaign passes the model's when
+        its nuisance terms include ``loads``); 0 = the nominal loads are exact
 
     Returns
     -------
@@ -431,16 +435,21 @@ def next_experiment(
     if criterion == "task":
         _task_matrix(robot, task)  # refuse early without a task
     if criterion == "eig":
+        if load_sd:
+            raise ConfigurationError("argument 'load_sd': criterion 'eig' (nested Monte Carlo) does not marginalise a load factor; "
+                                     "use A, D, worst, worst_rel or task")
         scores = criterion_eig(draws, robot, rig.sensors, q, loads, n_outer=eig_samples[0], n_inner=eig_samples[1], seed=seed)
     else:
-        scores = _linear(criterion, sub, robot, rig.sensors, q, loads, cov, batch_size, _task_matrix(robot, task) if criterion == "task" else None, tsd)
+        scores = _linear(criterion, sub, robot, rig.sensors, q, loads, cov, batch_size, _task_matrix(robot, task) if criterion == "task" else None, tsd,
+                         load_sd)
     flat = np.argsort(-scores, axis=None)
     best_c, best_l = np.unravel_index(flat[0], scores.shape)
     q_best, l_best, s_best, refined = q[best_c], int(best_l), float(scores[best_c, best_l]), False
     if refine and n_refine > 0:
         top = flat[: int(n_refine)]
         tc, tl = np.unravel_index(top, scores.shape)
-        q_ref, ok = refine_candidates(criterion, sub, robot, rig.sensors, q[tc], loads, tl, rig.envelope, cov=cov, task=task, target_sd=tsd)
+        q_ref, ok = refine_candidates(criterion, sub, robot, rig.sensors, q[tc], loads, tl, rig.envelope, cov=cov, task=task, target_sd=tsd,
+                                      load_sd=load_sd)
         if np.any(ok):
             idx = np.flatnonzero(ok)
             for i in idx:  # a few (≤ n_refine) re-scorings with the true criterion
@@ -448,13 +457,14 @@ def next_experiment(
                 if criterion == "eig":
                     s = float(criterion_eig(draws, robot, rig.sensors, qi, li, n_outer=eig_samples[0], n_inner=eig_samples[1], seed=seed)[0, 0])
                 else:
-                    s = float(_linear(criterion, sub, robot, rig.sensors, qi, li, cov, 1, _task_matrix(robot, task) if criterion == "task" else None, tsd)[0, 0])
+                    s = float(_linear(criterion, sub, robot, rig.sensors, qi, li, cov, 1, _task_matrix(robot, task) if criterion == "task" else None, tsd,
+                                      load_sd)[0, 0])
                 if s > s_best:
                     q_best, l_best, s_best, refined = q_ref[i], int(tl[i]), s, True
     mask, codes = pose_ok(robot, rig.envelope, q_best[None])
     if not bool(np.asarray(mask)[0]):  # pragma: no cover - candidates and refined poses are checked
         raise SafetyError(f"next_experiment: the proposed pose fails the envelope ({describe_reasons(int(np.asarray(codes)[0]))})")
-    red = variance_reduction(sub, robot, rig.sensors, q_best[None], [loads[l_best]], cov=cov)[0, 0]
+    red = variance_reduction(sub, robot, rig.sensors, q_best[None], [loads[l_best]], cov=cov, load_sd=load_sd)[0, 0]
     unexc = unexcitable_joints(rig)
     var_before = np.diag(cov).copy()
     name = rig.load_names[l_best]
