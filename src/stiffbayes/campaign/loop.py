@@ -306,6 +306,7 @@ def _measure(store, safe, backends: Backends, rig, settings, home, idx: int, pla
     unloaded reading stored is the mean of the two (before and after): loaded − mean
     cancels a baseline that drifts linearly in time (the load and unload take the same time).
     """
+    from stiffbayes.hardware.sample_set import read_together
     from stiffbayes.mechanics.loads import wrench_base
 
     load, name = rig.loads[plan.load_index], rig.load_names[plan.load_index]
@@ -315,16 +316,16 @@ def _measure(store, safe, backends: Backends, rig, settings, home, idx: int, pla
         _settle(safe, settings)
     q_act = np.asarray(safe.actual_q(), dtype=np.float64)
     sensors = backends.sensors(idx)
-    unloaded = {nm: np.asarray(b.read(), dtype=np.float64) for nm, b in sensors.items()}
+    unloaded, _t = read_together(sensors)  # all sensors at once, after the settle (one timestamp)
     backends.load_handler.apply(safe, load, name)
     try:
         _settle(safe, settings)
-        loaded = {nm: np.asarray(b.read(), dtype=np.float64) for nm, b in sensors.items()}
+        loaded, _t = read_together(sensors)
     finally:
         backends.load_handler.remove(safe, load, name)
     if settings.bracket:
         _settle(safe, settings)
-        after = {nm: np.asarray(b.read(), dtype=np.float64) for nm, b in sensors.items()}
+        after, _t = read_together(sensors)
         unloaded = {nm: _bracket_mean(rig.sensors[nm], unloaded[nm], after[nm]) for nm in sensors}
     from stiffbayes.mechanics.sensors import differential
 

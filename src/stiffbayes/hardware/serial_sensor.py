@@ -51,6 +51,7 @@ import numpy as np
 import serial
 
 from stiffbayes.errors import ConfigurationError, HardwareError
+from stiffbayes.hardware.sample_set import DeviceClock
 
 __all__ = ["LineProtocol", "Calibration", "SerialSensor", "PRESETS", "robust_mean"]
 
@@ -109,8 +110,18 @@ class LineProtocol:
         """The same protocol in poll mode (a str gets ``\\n`` appended unless it ends a line)."""
         return dataclasses.replace(self, request=_as_request(request))
 
+    @property
+    def has_time(self) -> bool:
+        """True when the lines carry the device's timestamp (a named group ``time``, seconds)."""
+        return "time" in self._rx.groupindex
+
     def parse(self, line: bytes):
         """``(value, unit)`` of one line in the line's unit, or None if it does not parse."""
+        got = self.parse_timed(line)
+        return None if got is None else got[1:]
+
+    def parse_timed(self, line: bytes):
+        """``(device time [s] or None, value, unit)`` of one line, or None if it does not parse."""
         try:
             text = line.decode(self.encoding).strip()
         except UnicodeDecodeError:
@@ -120,12 +131,13 @@ class LineProtocol:
             return None
         try:
             value = float(m.group("value"))
+            t = float(m.group("time")) if self.has_time else None
         except (TypeError, ValueError):
             return None
         unit = m.groupdict().get("unit") or self.unit
-        if unit not in self._units() or not math.isfinite(value):
+        if unit not in self._units() or not math.isfinite(value) or (t is not None and not math.isfinite(t)):
             return None
-        return value, unit
+        return t, value, unit
 
     def to_base(self, value: float, unit: str) -> float:
         """Value in V (volts) or m (distance)."""
@@ -149,7 +161,7 @@ class LineProtocol:
                 f"{where}: unknown protocol {spec!r} (presets: {', '.join(PRESETS)}; or a regex with (?P<value>...))"
             )
         if isinstance(spec, dict):
-            known = {"pattern", "preset", "quantity", "unit", "request", "encoding"}
+            known = {"pattern", "preset", "quantity", "unit", "request", "encoding", "timestamp"}
             for key in spec:
                 if key not in known:
                     raise ConfigurationError(f"{where}: unknown key {key!r} (known: {', '.join(sorted(known))})")
@@ -170,6 +182,11 @@ class LineProtocol:
                 base["request"] = _as_request(spec["request"], where=f"{where}: key 'request'")
             if "unit" not in spec and "quantity" in spec and "preset" not in spec:
                 base["unit"] = "V" if spec["quantity"] == "volts" else "mm"
+            stamp = spec.get("timestamp", False)
+            if not isinstance(stamp, bool):
+                raise ConfigurationError(f"{where}: key 'timestamp' must be true or false, got {stamp!r}")
+            if stamp:  # each line starts with the device's clock: "T=<seconds> <sample>"
+                base["pattern"] = TIME_PREFIX + base["pattern"]
             try:
                 return cls(**base)
             except ConfigurationError as exc:
@@ -191,6 +208,9 @@ def _as_request(request, *, where: str = "request"):
         request += b"\n"
     return request
 
+
+#: the prefix of a timestamped line (protocol key ``timestamp = true``): ``T=<device clock, s> ``
+TIME_PREFIX = rf"T\s*=\s*(?P<time>{_NUM})\s+"
 
 #: built-in protocols: ``V=1.2345`` (optionally ``V=1.2 V``/``mV``) and ``D=12.345 mm``
 PRESETS = {
@@ -326,6 +346,8 @@ class SerialSensor:
         self.n_bad_lines_total = 0
         self._ser = None
         self._buf = bytearray()
+        self._n_stale = 0
+        self.clock = DeviceClock()  # the device clock's offset (timestamped lines)
         if open:
             self.open()
 
@@ -341,6 +363,7 @@ class SerialSensor:
         except (serial.SerialException, OSError, ValueError) as exc:
             raise HardwareError(f"sensor on {self.port}: could not open the serial port ({_short(exc)})") from None
         self._buf.clear()
+        self.clock.reset()  # another device (or the same one replugged) may have another clock
 
     def close(self) -> None:
         """Close the port (idempotent)."""
@@ -464,12 +487,19 @@ class SerialSensor:
                 raise self._lost(exc) from None
             self._buf.extend(chunk)
 
-    def read_samples(self, n: int | None = None):
-        """``n`` (default ``n_average``) calibrated samples [m] and the unparseable line count."""
-        n = self.n_average if n is None else int(n)
+    # ----------------------------------------------------------------- freshness
+    def _acquire(self, n: int, parse, expected: str):
+        """``n`` samples taken after this call: (payloads, unparseable lines, stale lines).
+
+        ``parse(line) -> None | (device time or None, payload)``. Everything buffered
+        before the call is discarded (the input buffer; a stream's first, maybe partial,
+        line). Timestamped lines are judged by ``self.clock`` (:class:`DeviceClock`): those stamped before
+        the call are dropped; none fresh within ``timeout`` (the device keeps sending
+        old samples) raises HardwareError.
+        """
         self.open()
         ser = self._ser
-        samples, bad, last_bad = [], 0, b""
+        t_call = time.monotonic()
         try:
             ser.reset_input_buffer()
         except (serial.SerialException, OSError, termios.error) as exc:
@@ -477,7 +507,25 @@ class SerialSensor:
         self._buf.clear()
         if self.protocol.request is None:
             self._read_line()  # the first line after a flush may be a fragment: drop it
-        while len(samples) < n:
+        rows, bad, last_bad, n_fresh, t_progress = [], 0, b"", 0, None
+        while True:
+            if rows and rows[-1][0] is not None:
+                offset = self.clock.offset()[0]
+                fresh = [p for t, p in rows if t is not None and self.clock.fresh(t, t_call)] if self.clock.trusted else None
+            else:
+                offset, fresh = None, [p for _, p in rows]
+            if fresh is not None:
+                if len(fresh) >= n:
+                    return fresh[:n], bad, len(rows) - len(fresh)
+                now = time.monotonic()
+                if t_progress is None or len(fresh) > n_fresh:
+                    n_fresh, t_progress = len(fresh), now
+                elif now - t_progress > self.timeout:
+                    self.clock.reset()  # the device clock may have been reset: the next read estimates anew
+                    raise HardwareError(
+                        f"sensor on {self.port}: no fresh sample within the {self.timeout:g} s time-out: "
+                        f"{len(rows) - len(fresh)} lines were timestamped before the read (device clock "
+                        f"{offset:+.3f} s from the host's); samples from before the arm settled are refused")
             if self.protocol.request is not None:
                 try:
                     ser.reset_input_buffer()
@@ -490,7 +538,8 @@ class SerialSensor:
                 except (serial.SerialException, OSError, termios.error) as exc:
                     raise self._lost(exc) from None
             line = self._read_line()
-            parsed = self.protocol.parse(line)
+            t_rx = time.monotonic()
+            parsed = parse(line)
             if parsed is None:
                 bad += 1
                 self.n_bad_lines_total += 1
@@ -498,11 +547,30 @@ class SerialSensor:
                 if bad > self.max_bad_lines:
                     raise HardwareError(
                         f"sensor on {self.port}: {bad} unparseable lines while reading {n} samples "
-                        f"(last {last_bad[:40]!r}; expected lines matching {self.protocol.pattern[:60]!r})"
+                        f"(last {last_bad[:40]!r}; expected lines matching {expected[:60]!r})"
                     )
                 continue
-            value, unit = parsed
-            samples.append(self.calibration.to_metres(self.protocol.to_base(value, unit), self.protocol.quantity))
+            if parsed[0] is not None:
+                self.clock.add(t_rx, parsed[0])
+            rows.append(parsed)
+
+    def read_samples(self, n: int | None = None):
+        """``n`` (default ``n_average``) calibrated samples [m] and the unparseable line count.
+
+        Only samples taken after the call (:meth:`_acquire`): a read begins after the arm
+        settled, so nothing from the previous pose reaches the average.
+        """
+        n = self.n_average if n is None else int(n)
+        proto, cal = self.protocol, self.calibration
+
+        def parse(line):
+            got = proto.parse_timed(line)
+            if got is None:
+                return None
+            t, value, unit = got
+            return t, cal.to_metres(proto.to_base(value, unit), proto.quantity)
+
+        samples, bad, self._n_stale = self._acquire(n, parse, proto.pattern)
         return np.asarray(samples, dtype=np.float64), bad
 
     def read(self) -> np.ndarray:
@@ -516,6 +584,7 @@ class SerialSensor:
             "n_bad_lines": int(bad),
             "median": float(np.median(x)),
             "std": float(np.std(x[keep], ddof=1)) if np.sum(keep) > 1 else 0.0,
+            "n_stale": int(self._n_stale),
         }
         return np.array([mean])
 

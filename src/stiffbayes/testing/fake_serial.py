@@ -23,6 +23,13 @@ the master: the reader sees an I/O error or EOF and the port path vanishes).
 wire length |T·s − a| from a fixed anchor a (base frame) to a tool point s, with the
 TCP pose T taken from any ``pose_fn`` — e.g. ``FakeURController.tcp_pose`` (the fake
 UR controller's plant, so that robot and sensor share one simulated truth).
+:class:`PoseGauge` is the same for a dial gauge (e · s along a fixed axis).
+
+Timestamps (``timestamps=True``): each line starts with the device's own clock,
+``T=<t_dev> `` with t_dev = ``clock_rate`` · (host monotonic time) + ``clock_skew_s``;
+:meth:`backlog` sends a burst of old samples (stamped ``age_s`` ago, an old value: a
+device that dumps its buffer late). :class:`FakeSerialBox` is a multi-channel box on
+one pty: each line carries every channel, ``[t_dev] v1 v2 ... vN`` (mm).
 """
 
 from __future__ import annotations
@@ -37,7 +44,7 @@ from typing import Callable
 
 import numpy as np
 
-__all__ = ["FakeSerialDevice", "PoseWire"]
+__all__ = ["FakeSerialDevice", "FakeSerialBox", "PoseWire", "PoseGauge"]
 
 _GARBAGE = (b"\x00\xff\xfe\x80", b"V=abc", b"#@!?*", b"D==", b"\x1b[2J ERROR 17", b"1.2.3.4")
 
@@ -68,6 +75,26 @@ class PoseWire:
         return float(np.linalg.norm(t[:3, :3] @ self.offset_tool + t[:3, 3] - self.anchor_base))
 
 
+class PoseGauge(PoseWire):
+    r"""A dial gauge along a fixed unit axis e (base frame) on a tool point, as a ``value_fn``.
+
+    .. math:: x = e^T (R\,s_{tool} + p) - x_0
+
+    (the reading model of :class:`stiffbayes.mechanics.sensors.DialGauge`, less the
+    gauge's zero ``zero_m``).
+    """
+
+    def __init__(self, pose_fn: Callable[[], np.ndarray], axis_base, offset_tool=(0.0, 0.0, 0.0), zero_m: float = 0.0):
+        super().__init__(pose_fn, np.zeros(3), offset_tool)
+        e = np.asarray(axis_base, dtype=np.float64).reshape(3)
+        self.axis_base = e / np.linalg.norm(e)
+        self.zero_m = float(zero_m)
+
+    def __call__(self) -> float:
+        t = np.asarray(self.pose_fn(), dtype=np.float64).reshape(4, 4)
+        return float(self.axis_base @ (t[:3, :3] @ self.offset_tool + t[:3, 3]) - self.zero_m)
+
+
 class FakeSerialDevice:
     """A displacement sensor behind a pty (context manager; starts on construction).
 
@@ -84,6 +111,8 @@ class FakeSerialDevice:
     terminator : line terminator (``b"\\n"`` or ``b"\\r\\n"``)
     noise_m, outlier_rate, outlier_m, garbage_rate, partial_rate : faults
     seed : seed of the fault/noise generator
+    timestamps : prefix every line with the device clock ``T=<t_dev> `` (s, 6 decimals)
+    clock_skew_s, clock_rate : the device clock, t_dev = clock_rate · monotonic() + clock_skew_s
     """
 
     def __init__(
@@ -106,6 +135,9 @@ class FakeSerialDevice:
         partial_rate: float = 0.0,
         seed: int = 0,
         start: bool = True,
+        timestamps: bool = False,
+        clock_skew_s: float = 0.0,
+        clock_rate: float = 1.0,
     ):
         if mode not in ("stream", "poll"):
             raise ValueError(f"mode must be 'stream' or 'poll', got {mode!r}")
@@ -126,6 +158,9 @@ class FakeSerialDevice:
         self.outlier_m = outlier_m
         self.garbage_rate = garbage_rate
         self.partial_rate = partial_rate
+        self.timestamps = bool(timestamps)
+        self.clock_skew_s = float(clock_skew_s)
+        self.clock_rate = float(clock_rate)
         self._rng = np.random.default_rng(seed)
         self._lock = threading.Lock()
         self._silent = False
@@ -154,7 +189,8 @@ class FakeSerialDevice:
 
     def set(self, **faults) -> None:
         """Change fault settings at run time (``noise_m``, ``garbage_rate``, ...)."""
-        allowed = {"noise_m", "outlier_rate", "outlier_m", "garbage_rate", "partial_rate", "value_fn", "rate_hz"}
+        allowed = {"noise_m", "outlier_rate", "outlier_m", "garbage_rate", "partial_rate", "value_fn", "rate_hz",
+                   "clock_skew_s", "clock_rate"}
         with self._lock:
             for key, value in faults.items():
                 if key not in allowed:
@@ -170,6 +206,17 @@ class FakeSerialDevice:
         """Send these bytes verbatim before the next sample line."""
         with self._lock:
             self._pending.extend(raw)
+
+    def device_time(self, host_t: float | None = None) -> float:
+        """The device clock [s] at host monotonic time ``host_t`` (default now)."""
+        return self.clock_rate * (time.monotonic() if host_t is None else host_t) + self.clock_skew_s
+
+    def backlog(self, value, n: int, age_s: float, period_s: float = 0.002) -> None:
+        """Send, before the next sample, ``n`` old samples of ``value`` (m; the box: one per
+        channel), the newest stamped ``age_s`` ago and the others ``period_s`` apart."""
+        now = time.monotonic() - float(age_s)
+        lines = [self._body(value, self.device_time(now - (n - 1 - i) * period_s)) + self.terminator for i in range(int(n))]
+        self.inject(b"".join(lines))
 
     def unplug(self) -> None:
         """Simulate pulling the cable: close the pty master (and our slave fd)."""
@@ -204,23 +251,31 @@ class FakeSerialDevice:
         if self.garbage_rate and rng.random() < self.garbage_rate:
             self.n_garbage += 1
             return _GARBAGE[int(rng.integers(len(_GARBAGE)))] + self.terminator
-        x = float(self.value_fn())
+        x = self._sample()
         if self.noise_m:
-            x += float(rng.normal(0.0, self.noise_m))
+            x = x + rng.normal(0.0, self.noise_m, np.shape(x) or None)
         if self.outlier_rate and rng.random() < self.outlier_rate:
             self.n_outliers += 1
-            x += self.outlier_m * (1.0 if rng.random() < 0.5 else -1.0)
+            x = x + self.outlier_m * (1.0 if rng.random() < 0.5 else -1.0)
+        body = self._body(x, self.device_time())
+        if self.partial_rate and rng.random() < self.partial_rate:
+            self.n_partial += 1
+            return body[: int(rng.integers(1, max(2, len(body))))]
+        self.n_lines += 1
+        return body + self.terminator
+
+    def _sample(self):
+        return float(self.value_fn())
+
+    def _body(self, x, t_dev: float) -> bytes:
+        """One line (no terminator) encoding ``x`` [m], stamped ``t_dev`` when ``timestamps``."""
         if self.encode is not None:
             body = self.encode(x)
         elif self.protocol == "volts":
             body = f"V={x * self.supply_volts / self.length_m:.{self.decimals}f}".encode()
         else:
             body = f"D={x * 1e3:.{self.decimals}f} mm".encode()
-        if self.partial_rate and rng.random() < self.partial_rate:
-            self.n_partial += 1
-            return body[: int(rng.integers(1, max(2, len(body))))]
-        self.n_lines += 1
-        return body + self.terminator
+        return f"T={t_dev:.6f} ".encode() + body if self.timestamps else body
 
     def _write(self, data: bytes) -> None:
         try:
@@ -283,3 +338,34 @@ class FakeSerialDevice:
                     self._emit()
                 else:
                     self._write(b"ERR unknown command" + self.terminator)
+
+
+class FakeSerialBox(FakeSerialDevice):
+    """A multi-channel gauge box on one pty: each line carries all channels.
+
+    A line is ``[t_dev] v1 v2 ... vN`` (values in mm with ``decimals`` digits,
+    separated by ``separator``; the device time first when ``timestamps``), streamed
+    or sent in answer to ``request``. ``value_fns[i]()`` is channel i+1's true value [m].
+    The other arguments and faults are :class:`FakeSerialDevice`'s (noise is drawn per
+    channel; an outlier or garbage line spoils the whole line).
+    """
+
+    def __init__(self, value_fns, *, separator: str = " ", **kw):
+        kw.setdefault("protocol", "distance")
+        self.value_fns = list(value_fns)
+        self.separator = separator
+        super().__init__(None, **kw)
+
+    def set_channel(self, i: int, fn) -> None:
+        """Channel ``i`` (1-based) reads ``fn()`` from now on."""
+        with self._lock:
+            self.value_fns[int(i) - 1] = fn
+
+    def _sample(self):
+        return np.array([float(f()) for f in self.value_fns])
+
+    def _body(self, x, t_dev: float) -> bytes:
+        fields = [f"{v * 1e3:.{self.decimals}f}" for v in np.broadcast_to(np.asarray(x, dtype=np.float64), (len(self.value_fns),))]
+        if self.timestamps:
+            fields.insert(0, f"{t_dev:.6f}")
+        return self.separator.join(fields).encode()
