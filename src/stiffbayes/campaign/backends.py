@@ -54,7 +54,11 @@ def _simulated_backends(config: CampaignConfig, home: np.ndarray) -> Backends:
         return {nm: SimulatedSensor(robot, s, seed=np.random.SeedSequence([seed, int(experiment), i, 0x5E45]), name=nm)
                 for i, (nm, s) in enumerate(rig.sensors.items())}
 
-    return Backends(robot=robot, sensors=sensors, load_handler=AutomaticLoadHandler(), is_real=False, truth=k, close=robot.close)
+    from stiffbayes.campaign.measured_load import simulation_force_meter
+
+    meter = simulation_force_meter(robot, sim.get("force_meter"), seed)  # [simulation] force_meter, or None
+    return Backends(robot=robot, sensors=sensors, load_handler=AutomaticLoadHandler(), is_real=False, truth=k, close=robot.close,
+                    force_meter=meter)
 
 
 register_hardware("sim", _simulated_backends)
@@ -85,6 +89,8 @@ def check_rig_drivers(config, hw: HardwareConfig | None = None) -> None:
     hw = hw or HardwareConfig.from_rig(cfg.rig)
     if hw.force_rig is not None:
         check_driver(hw.force_rig["driver"], f"{hw.where} [hardware.force_rig]", allow=cfg.allowed_drivers)
+    if hw.force_meter is not None:
+        check_driver(hw.force_meter["driver"], f"{hw.where} [hardware.force_meter]", allow=cfg.allowed_drivers)
     for name, table in hw.sensors.items():
         check_driver(table.get("driver", "serial"), f"{hw.where} [hardware.sensors.{name}]", allow=cfg.allowed_drivers)
 
@@ -162,8 +168,12 @@ def build_backends(config, home=None, *, armed: bool = True, confirmed: bool = F
         h = home if home is not None else home_pose(rig.robot, rig.envelope, cfg.settings.home)
         return make_backends(cfg, h)
     check_rig_drivers(cfg, hw)  # before anything opens
+    from stiffbayes.campaign.measured_load import check_force_meter, open_force_meter
+
+    check_force_meter(hw, cfg.allowed_drivers)  # its keys, before anything opens
     say = out or (lambda s: print(s, file=sys.stderr))
     opened = []
+    meter = None
     try:
         serials = {}
         for name, table in hw.sensors.items():
@@ -190,6 +200,9 @@ def build_backends(config, home=None, *, armed: bool = True, confirmed: bool = F
         guard = GuardedRobot(ur, armed=armed, confirmed=confirmed, confirm=confirm, host=hw.host,
                              prompt_timeout_s=hw.prompt_timeout_s)
         guard._call("setPayload", lambda: ur.set_payload(hw.tool_mass, hw.tool_cog))  # the tool only, no load
+        meter = open_force_meter(hw, guard, cfg.allowed_drivers)  # [hardware.force_meter] (on the robot's link), or None
+        if meter is not None:
+            opened.append(meter)
     except BaseException:
         for o in reversed(opened):
             try:
@@ -207,14 +220,14 @@ def build_backends(config, home=None, *, armed: bool = True, confirmed: bool = F
         if closed:
             return
         closed.append(True)
-        for o in [guard, *serials.values(), *([driver] if driver is not None else [])]:
+        for o in [guard, *serials.values(), *([driver] if driver is not None else []), *([meter] if meter is not None else [])]:
             try:
                 if callable(getattr(o, "close", None)):
                     o.close()
             except Exception:  # noqa: BLE001 - closing must not hide the campaign's error
                 pass
 
-    return Backends(robot=guard, sensors=sensors, load_handler=handler, is_real=True, truth=None, close=close)
+    return Backends(robot=guard, sensors=sensors, load_handler=handler, is_real=True, truth=None, close=close, force_meter=meter)
 
 
 def _registered_factory(config, home):

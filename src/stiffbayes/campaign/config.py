@@ -187,7 +187,7 @@ class CampaignConfig:
 
 
 _CONFIG_KEYS = {"rig", "store", "campaign", "prior", "simulation"}
-_SIM_KEYS = {"k_true", "truth_seed", "truth_log_sd", "seed", "gravity", "q_noise", "realistic", "effects"}
+_SIM_KEYS = {"k_true", "truth_seed", "truth_log_sd", "seed", "gravity", "q_noise", "realistic", "effects", "force_meter"}
 
 
 def draw_true_stiffness(robot, seed: int, log_sd: float = TRUTH_LOG_SD) -> np.ndarray:
@@ -269,6 +269,10 @@ def simulation_from_dict(d: dict, robot, where: str = "[simulation]") -> dict:
     effects = merge_effects(effects, effects_from_dict({key: v for key, v in d.items() if key in EFFECT_KEYS}, robot, k, where))
     if effects:
         out["effects"] = effects
+    if "force_meter" in d:  # the simulated rig's F/T meter (stiffbayes.campaign.measured_load)
+        from stiffbayes.campaign.measured_load import sim_force_meter_table
+
+        out["force_meter"] = sim_force_meter_table(d["force_meter"], where)
     return out
 
 

@@ -306,6 +306,7 @@ def _measure(store, safe, backends: Backends, rig, settings, home, idx: int, pla
     unloaded reading stored is the mean of the two (before and after): loaded − mean
     cancels a baseline that drifts linearly in time (the load and unload take the same time).
     """
+    from stiffbayes.campaign import measured_load
     from stiffbayes.hardware.sample_set import read_together
     from stiffbayes.mechanics.loads import wrench_base
 
@@ -317,10 +318,12 @@ def _measure(store, safe, backends: Backends, rig, settings, home, idx: int, pla
     q_act = np.asarray(safe.actual_q(), dtype=np.float64)
     sensors = backends.sensors(idx)
     unloaded, _t = read_together(sensors)  # all sensors at once, after the settle (one timestamp)
+    meter = measured_load.zero(backends)  # the force meter (if any), zeroed settled and unloaded
     backends.load_handler.apply(safe, load, name)
     try:
         _settle(safe, settings)
         loaded, _t = read_together(sensors)
+        measured = measured_load.read(meter, rig.robot, load, q_act)  # (wrench, sd) under the load, or None
     finally:
         backends.load_handler.remove(safe, load, name)
     if settings.bracket:
@@ -338,6 +341,7 @@ def _measure(store, safe, backends: Backends, rig, settings, home, idx: int, pla
             store.record_reading(idx, nm, unloaded[nm], loaded[nm], sigma=sensor.sigma)
         else:
             store.record_reading(idx, nm, np.zeros_like(d), d, sigma=sensor.sigma)
+    measured_load.record(store, idx, measured)
     return q_act, np.asarray(wrench_base(rig.robot, load, q_act), dtype=np.float64)
 
 

@@ -49,7 +49,11 @@ from stiffbayes.campaign.store_schema import (
     _vector,
 )
 
+#: the measured wrench's sd columns of the measurement table (N, N m)
+WRENCH_SD_COLUMNS = tuple(f"sd_{c}" for c in WRENCH_COLUMNS)
+
 __all__ = [
+    "WRENCH_SD_COLUMNS",
     "CampaignStore",
     "ResumeState",
     "integrity_check",
@@ -264,16 +268,38 @@ class CampaignStore(StoreConnection):
 
         self._write(f"marking experiment {experiment}", fn)
 
+    def record_measured_load(self, experiment: int, wrench, sd) -> None:
+        """Store the wrench a force meter measured under the experiment's load, and its sd.
+
+        ``wrench`` (6,) [f; m] at the TCP, base frame [N, N m], and ``sd`` (6,) >= 0, both
+        finite (:mod:`stiffbayes.campaign.measured_load`); the nominal ``wrench`` stays.
+        """
+        wj = _dumps(_vector(wrench, "measured wrench", n=6))
+        sv = _vector(sd, "wrench sd", n=6)
+        if min(sv) < 0:
+            raise StoreError(f"record_measured_load: 'sd' must be >= 0 for experiment {experiment}")
+        sj = _dumps(sv)
+
+        def fn(con):
+            self._check_experiment(con, experiment)
+            con.execute("UPDATE experiment SET measured_wrench = ?, wrench_sd = ?, updated_at = ? WHERE idx = ?",
+                        (wj, sj, _now(), int(experiment)))
+
+        self._write(f"recording the measured load of experiment {experiment}", fn)
+
     def experiments(self) -> pd.DataFrame:
-        """All experiments as a DataFrame (q, wrench as arrays; load as its table)."""
-        rows = self._read("SELECT idx, q, load, load_index, wrench, status, reason, criterion, score, planned_at, measured_at FROM experiment ORDER BY idx")
-        cols = ["experiment", "q", "load", "load_index", "wrench", "status", "reason", "criterion", "score", "planned_at", "measured_at"]
+        """All experiments as a DataFrame (q, wrench, measured_wrench, wrench_sd as arrays or None; load as its table)."""
+        rows = self._read("SELECT idx, q, load, load_index, wrench, status, reason, criterion, score, planned_at, measured_at, "
+                          "measured_wrench, wrench_sd FROM experiment ORDER BY idx")
+        cols = ["experiment", "q", "load", "load_index", "wrench", "status", "reason", "criterion", "score", "planned_at", "measured_at",
+                "measured_wrench", "wrench_sd"]
         recs = []
         for r in rows:
             rec = dict(zip(cols, r))
             rec["q"] = np.asarray(json.loads(rec["q"]))
             rec["load"] = None if rec["load"] is None else json.loads(rec["load"])
-            rec["wrench"] = None if rec["wrench"] is None else np.asarray(json.loads(rec["wrench"]))
+            for c in ("wrench", "measured_wrench", "wrench_sd"):
+                rec[c] = None if rec[c] is None else np.asarray(json.loads(rec[c]))
             recs.append(rec)
         return pd.DataFrame.from_records(recs, columns=cols)
 
@@ -432,17 +458,21 @@ class CampaignStore(StoreConnection):
 
         An experiment without a stored wrench gets it from its load and q through
         :func:`stiffbayes.mechanics.loads.wrench_base` (with the campaign's robot).
+        An experiment whose load a force meter measured (``measured_wrench``, store
+        schema 3) has the *measured* wrench in ``fx_N .. mz_Nm``; when any experiment has
+        one the table also has ``sd_fx_N .. sd_mz_Nm`` (:data:`WRENCH_SD_COLUMNS`: the
+        measurement's sd, NaN for an experiment taken at its nominal load).
         """
         camp = self.campaign()
         n = camp["n_joints"]
-        exps = self._read("SELECT idx, q, load, wrench FROM experiment WHERE status = 'measured' ORDER BY idx")
+        exps = self._read("SELECT idx, q, load, wrench, measured_wrench, wrench_sd FROM experiment WHERE status = 'measured' ORDER BY idx")
         rows = self._read(
             "SELECT r.experiment, r.sensor, r.component, r.value, r.sigma FROM reading r JOIN experiment e ON e.idx = r.experiment "
             "WHERE e.status = 'measured' AND r.good = 1 ORDER BY r.experiment, r.id"
         )
-        exp_q, exp_w, loads = {}, {}, {}
+        exp_q, exp_w, exp_sd, loads = {}, {}, {}, {}
         robot = None
-        for idx, qj, lj, wj in exps:
+        for idx, qj, lj, wj, mj, sj in exps:
             q = np.asarray(json.loads(qj), dtype=np.float64)
             load = None if lj is None else json.loads(lj)
             if load is not None:
@@ -459,6 +489,9 @@ class CampaignStore(StoreConnection):
                 if robot is None:
                     robot = load_robot(camp["robot"])
                 w = np.asarray(wrench_base(robot, load_from_dict(load, where=f"{self._where}: experiment {idx} load"), q))
+            if mj is not None:  # measured by the force meter: the table carries the measurement
+                w = np.asarray(json.loads(mj), dtype=np.float64)
+                exp_sd[idx] = np.asarray(json.loads(sj), dtype=np.float64) if sj is not None else np.full(6, np.nan)
             exp_q[idx], exp_w[idx] = q, w
         cols = ["experiment"] + [f"q{j + 1}_rad" for j in range(n)] + list(WRENCH_COLUMNS) + ["sensor", "component", "value", "sigma"]
         recs = []
@@ -467,6 +500,11 @@ class CampaignStore(StoreConnection):
         frame = pd.DataFrame.from_records(recs, columns=cols)
         frame = frame.astype({"experiment": "int64", "component": "int64", "value": "float64", "sigma": "float64", **{c: "float64" for c in cols[1 : 1 + n + 6]}})
         frame["sensor"] = frame["sensor"].astype(object)
+        if exp_sd:
+            nan6 = np.full(6, np.nan)
+            sd = np.stack([exp_sd.get(int(e), nan6) for e in frame["experiment"]]) if len(frame) else np.zeros((0, 6))
+            for j, c in enumerate(WRENCH_SD_COLUMNS):
+                frame[c] = sd[:, j].astype(np.float64)
         if ((camp["config"] or {}).get("campaign") or {}).get("bracket"):
             frame["bracket"] = np.ones(len(frame), dtype=np.int64)  # read unloaded-loaded-unloaded (CampaignSettings.bracket)
         sidecar = {"robot": camp["robot"], "sensors": camp["sensors"]}

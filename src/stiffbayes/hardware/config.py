@@ -20,7 +20,7 @@ LOAD_HANDLERS = ("operator", "automatic")
 _KEYS = {
     "robot", "host", "frequency", "speed_cap", "acc_cap", "command_timeout_s", "connect_timeout_s", "reconnect_attempts",
     "backoff_s", "stale_after_s", "stop_deceleration", "q_tolerance", "tool_mass", "tool_cog", "load_handler",
-    "prompt_timeout_s", "recover_timeout_s", "max_recoveries", "sensor", "sensors", "force_rig",
+    "prompt_timeout_s", "recover_timeout_s", "max_recoveries", "sensor", "sensors", "force_rig", "force_meter",
 }  # fmt: skip
 #: safety_status_bits that mean the arm was stopped by its safety system (RTDE guide)
 
@@ -104,6 +104,9 @@ class HardwareConfig:
         keys, no ``driver`` key) or a table with ``driver`` (another instrument's driver and its keys)
     force_rig : the ``[hardware.force_rig]`` table, or None; its ``driver`` is an entry-point name
         (or a raw ``module:callable`` used only with ``--allow-driver``, :mod:`stiffbayes.hardware.drivers`)
+    force_meter : the ``[hardware.force_meter]`` table (``driver`` and its keys), or None (loads are
+        taken at their nominal wrench); the meter measures each applied load
+        (:mod:`stiffbayes.hardware.force_meters`: ``ur-wrist-ft``, ``ati-netft``, ``modbus-loadcell``)
     where : where the table came from (for messages)
     """
 
@@ -127,6 +130,7 @@ class HardwareConfig:
     max_recoveries: int = 5
     sensors: dict = dataclasses.field(default_factory=dict)
     force_rig: dict | None = None
+    force_meter: dict | None = None
     where: str = "[hardware]"
 
     @property
@@ -159,7 +163,7 @@ class HardwareConfig:
             max_recoveries=_num(hw, "max_recoveries", where, 5, integer=True, positive=False, lo=0),
         )
         if kind == "sim":
-            extra = sorted(set(hw) & {"host", "sensor", "sensors", "force_rig"})
+            extra = sorted(set(hw) & {"host", "sensor", "sensors", "force_rig", "force_meter"})
             if extra:
                 raise ConfigurationError(f"{where}: key {extra[0]!r} is for robot = 'ur'; robot = 'sim' simulates its sensors and loads")
             if handler != "automatic":
@@ -230,6 +234,17 @@ class HardwareConfig:
         if handler == "operator" and force_rig is not None:
             raise ConfigurationError(f"{where}: [hardware.force_rig] is declared but load_handler = 'operator'; "
                                      "set load_handler = 'automatic' to use it")
+        force_meter = None
+        if "force_meter" in hw:
+            wm = f"{where} [hardware.force_meter]"
+            force_meter = hw["force_meter"]
+            if not isinstance(force_meter, dict):
+                raise ConfigurationError(f"{wm}: expected a table")
+            if "driver" not in force_meter:
+                raise ConfigurationError(f"{wm}: missing key 'driver' (ur-wrist-ft, ati-netft, modbus-loadcell or another "
+                                         "installed force-meter driver)")
+            check_driver_syntax(force_meter["driver"], wm)  # its keys: the driver's from_config(open=False)
+            force_meter = dict(force_meter)
         stale = hw.get("stale_after_s")
         return cls(
             robot="ur", host=host.strip(), frequency=_num(hw, "frequency", where, 125.0, upper=500.0), speed_cap=speed,
@@ -240,7 +255,7 @@ class HardwareConfig:
             stale_after_s=None if stale is None else _num(hw, "stale_after_s", where, None),
             stop_deceleration=_num(hw, "stop_deceleration", where, 2.0, upper=40.0),
             q_tolerance=_num(hw, "q_tolerance", where, 1e-3), tool_mass=tool_mass, tool_cog=tuple(float(x) for x in cog),
-            load_handler=handler, sensors=sensors, force_rig=force_rig, where=where, **common,
+            load_handler=handler, sensors=sensors, force_rig=force_rig, force_meter=force_meter, where=where, **common,
         )
 
 

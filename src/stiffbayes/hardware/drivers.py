@@ -128,13 +128,14 @@ def resolve_driver(name, where: str, *, allow=()):
 def driver_names(hardware) -> list[tuple[str, object]]:
     """Every ``driver`` key of a ``[hardware]`` table: (its table, the name) pairs.
 
-    ``[hardware.force_rig]``, ``[hardware.sensor]`` and ``[hardware.sensors.<name>]``
-    (the instruments' tables) are looked at; nothing is validated or imported.
+    ``[hardware.force_rig]``, ``[hardware.force_meter]``, ``[hardware.sensor]`` and
+    ``[hardware.sensors.<name>]`` (the instruments' tables) are looked at; nothing is validated or imported.
     """
     out = []
     if not isinstance(hardware, dict):
         return out
-    tables = [("[hardware.force_rig]", hardware.get("force_rig")), ("[hardware.sensor]", hardware.get("sensor"))]
+    tables = [("[hardware.force_rig]", hardware.get("force_rig")), ("[hardware.force_meter]", hardware.get("force_meter")),
+              ("[hardware.sensor]", hardware.get("sensor"))]
     sensors = hardware.get("sensors")
     if isinstance(sensors, dict):
         tables += [(f"[hardware.sensors.{k}]", v) for k, v in sensors.items()]

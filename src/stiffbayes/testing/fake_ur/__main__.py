@@ -107,6 +107,9 @@ def parser() -> argparse.ArgumentParser:
       help="... but a sped-up motion lasts at least this long (default %(default)g)")
     a("--finish-delay", dest="finish_delay_s", type=_nonnegative, default=_D.finish_delay_s, metavar="S",
       help="an ended async moveJ reports 'finished' this much later (default %(default)g)")
+    a("--ft-noise", type=_floats, default=_D.ft_noise, metavar="SF,SM",
+      help="sd [N, N m] of the noise on each streamed actual_TCP_force package (default 0,0)")
+    a("--ft-seed", type=int, default=_D.ft_seed, metavar="SEED", help="seed of that noise (default %(default)s)")
     return p
 
 

@@ -56,6 +56,11 @@ class FakeURConfig:
     time_scale : motions run this many times faster than real time (tests).
     min_scaled_motion_s : ... but a sped-up motion lasts at least this long [s].
     finish_delay_s : an ended async moveJ reports "finished" this much later [s].
+    ft_noise : (σ_force [N], σ_moment [N m]) of the white Gaussian noise added to each
+        streamed ``actual_TCP_force`` package (a UR5e's wrist F/T: precision 3.5 N,
+        0.2 N m); default (0, 0): the plant's wrench exactly. ``state()`` reports it
+        without noise.
+    ft_seed : seed of that noise.
     """
 
     host: str = "127.0.0.2"
@@ -76,6 +81,8 @@ class FakeURConfig:
     time_scale: float = 1.0
     min_scaled_motion_s: float = 0.02
     finish_delay_s: float = 0.0
+    ft_noise: tuple = (0.0, 0.0)
+    ft_seed: int = 0
 
     @property
     def max_frequency(self) -> float:

@@ -77,6 +77,9 @@ class Controller:
         self.payload_cog = (0.0, 0.0, 0.0)
         self.payload_inertia = (0.0,) * 6
         self.ft_offset = np.zeros(6)
+        sf, sm = (float(x) for x in cfg.ft_noise)
+        self.ft_sigma = np.array([sf] * 3 + [sm] * 3)
+        self.ft_rng = np.random.default_rng(cfg.ft_seed)
         self.stream_mode = "normal"
         self.frozen = None
         self.armed: list[dict] = []
@@ -338,7 +341,10 @@ class Controller:
         qd = self.qd.tolist()
         qdd = self.qdd.tolist()
         zeros6 = [0.0] * 6
-        force = (self.raw_wrench - self.ft_offset).tolist()
+        force = self.raw_wrench - self.ft_offset  # zeroFtSensor: the offset is the wrench at the zero
+        if np.any(self.ft_sigma > 0):  # the F/T sensor's noise, a fresh draw per package
+            force = force + self.ft_sigma * self.ft_rng.standard_normal(6)
+        force = force.tolist()
         pose = self.pose_vec.tolist()
         power = self.robot_mode in (4, 5, 6, 7)
         status = (1 if power else 0) | (2 if self.runtime == PLAYING else 0)
