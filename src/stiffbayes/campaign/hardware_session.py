@@ -128,6 +128,11 @@ def describe_hardware(rig, hw: HardwareConfig | None = None) -> list[str]:
              f"{env.acc_cap:g} rad/s^2 (backend caps {hw.speed_cap:g}, {hw.acc_cap:g}); commands bounded by "
              f"{hw.command_timeout_s:g} s; tool {hw.tool_mass:g} kg"]
     for name, t in hw.sensors.items():
+        if t.get("driver", "serial") != "serial":  # another instrument's driver: its keys as given
+            how = "a raw module:callable, imported only with --allow-driver" if ":" in t["driver"] else "installed driver"
+            keys = ", ".join(f"{k} = {v!r}" for k, v in t.items() if k != "driver")
+            lines.append(f"sensor {name!r} ({rig.sensors[name].kind}): driver {t['driver']!r} ({how}; NOT opened): {keys}")
+            continue
         cal = (f"x = ({t['length_m']:g} m / {t['supply_volts']:g} V) V_o - {t.get('zero', 0.0):g} m (seed 000 eq. 112)"
                if "length_m" in t and "supply_volts" in t else f"zero {t.get('zero', 0.0):g} m")
         lines.append(f"sensor {name!r} ({rig.sensors[name].kind}): serial {t['port']} (NOT opened), "
@@ -255,7 +260,9 @@ def _allowing(cfg, allow, where: str):
     allow = tuple(str(a) for a in allow)
     if not allow:
         return cfg
-    named = [t["driver"] for t in [cfg.rig.hardware.get("force_rig")] if isinstance(t, dict) and "driver" in t]
+    from stiffbayes.hardware.drivers import driver_names
+
+    named = [d for _, d in driver_names(cfg.rig.hardware)]  # the force rig's and every sensor's
     for a in allow:
         if ":" not in a:
             raise ConfigurationError(f"--allow-driver {a}: expected a raw 'module:callable' (installed drivers need no "
@@ -310,12 +317,14 @@ def run_campaign(config, store_path=None, *, armed: bool = False, confirm=None, 
 
 
 def _rig_allowance(rig_path, hw: HardwareConfig, store) -> tuple:
-    """The raw driver the rig file ``rig_path`` declares, if the store's force rig is the same table."""
-    theirs = HardwareConfig.from_rig(_campaign.as_campaign_config(rig_path).rig).force_rig
+    """The raw drivers the rig file ``rig_path`` declares, if the store's force rig (and sensor) is the same table."""
+    their_hw = HardwareConfig.from_rig(_campaign.as_campaign_config(rig_path).rig)
+    theirs = their_hw.force_rig
+    sensors = tuple(t["driver"] for nm, t in their_hw.sensors.items() if ":" in t.get("driver", "") and hw.sensors.get(nm) == t)
     if theirs != hw.force_rig:
         raise ConfigurationError(f"{store}: its [hardware.force_rig] {hw.force_rig!r} is not the one {rig_path} declares "
                                  f"({theirs!r}); --rig allows nothing")
-    return (theirs["driver"],) if theirs is not None and ":" in theirs["driver"] else ()
+    return ((theirs["driver"],) if theirs is not None and ":" in theirs["driver"] else ()) + sensors
 
 
 def resume_campaign(store_path, *, armed: bool = False, confirm=None, prompt=None, out=None, progress: bool = True,

@@ -28,7 +28,8 @@ UR controller's plant, so that robot and sensor share one simulated truth).
 Timestamps (``timestamps=True``): each line starts with the device's own clock,
 ``T=<t_dev> `` with t_dev = ``clock_rate`` · (host monotonic time) + ``clock_skew_s``;
 :meth:`backlog` sends a burst of old samples (stamped ``age_s`` ago, an old value: a
-device that dumps its buffer late). :class:`FakeSerialBox` is a multi-channel box on
+device that dumps its buffer late), :meth:`freeze` a stuck one repeating its last line,
+:meth:`send_now` bytes left in the reader's input buffer. :class:`FakeSerialBox` is a multi-channel box on
 one pty: each line carries every channel, ``[t_dev] v1 v2 ... vN`` (mm).
 """
 
@@ -164,6 +165,7 @@ class FakeSerialDevice:
         self._rng = np.random.default_rng(seed)
         self._lock = threading.Lock()
         self._silent = False
+        self._frozen = None
         self._pending = bytearray()
         self._stop = threading.Event()
         self.n_lines = 0  # sample lines sent
@@ -207,6 +209,15 @@ class FakeSerialDevice:
         with self._lock:
             self._pending.extend(raw)
 
+    def send_now(self, raw: bytes) -> None:
+        """Write these bytes to the port at once (they wait in the reader's input buffer)."""
+        self._write(bytes(raw))
+
+    def freeze(self, on: bool = True) -> None:
+        """A stuck device: keep sending its current line (same value, same timestamp) over and over."""
+        with self._lock:
+            self._frozen = (self._body(self._sample(), self.device_time()) + self.terminator) if on else None
+
     def device_time(self, host_t: float | None = None) -> float:
         """The device clock [s] at host monotonic time ``host_t`` (default now)."""
         return self.clock_rate * (time.monotonic() if host_t is None else host_t) + self.clock_skew_s
@@ -248,6 +259,8 @@ class FakeSerialDevice:
     def _line(self) -> bytes:
         """One sample line with the configured faults (called with the lock held)."""
         rng = self._rng
+        if self._frozen is not None:
+            return self._frozen
         if self.garbage_rate and rng.random() < self.garbage_rate:
             self.n_garbage += 1
             return _GARBAGE[int(rng.integers(len(_GARBAGE)))] + self.terminator
