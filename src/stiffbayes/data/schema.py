@@ -4,14 +4,15 @@ The columns, in the order written (long format, one row per scalar reading; the 
 of each is in :mod:`stiffbayes.data.table`)::
 
     experiment, q1_rad .. qn_rad, fx_N, fy_N, fz_N, mx_Nm, my_Nm, mz_Nm,
-    sensor, component, value[, sigma][, bracket]
+    sensor, component, value[, sigma][, bracket][, sd_fx_N .. sd_mz_Nm]
 
 :func:`_validate_frame` types a raw frame (text cells of a CSV or the columns of a
 Parquet file) against its :class:`~stiffbayes.data.sidecar.Meta` and refuses every
 problem with a :class:`~stiffbayes.errors.DataError` naming the file, the row and the
 column: wrong-unit, duplicate, missing or unknown columns, cells that are not finite
-numbers or integers, unknown sensors, components out of range, σ ≤ 0, and experiments
-whose rows disagree on the pose or the wrench. **Row convention**: rows are numbered as
+numbers or integers, unknown sensors, components out of range, σ ≤ 0, some but not all
+of the six wrench-sd columns, a wrench sd < 0, and experiments whose rows disagree on the
+pose, the wrench or its sd. **Row convention**: rows are numbered as
 a spreadsheet shows them, the header is row 1 and the first data row is row 2 (for a
 Parquet file too, so that an exported CSV of it has the same numbers).
 """
@@ -30,11 +31,13 @@ from stiffbayes.errors import ConfigurationError, DataError
 if TYPE_CHECKING:
     from stiffbayes.data.sidecar import Meta
 
-__all__ = ["WRENCH_COLUMNS", "joint_columns", "columns_for"]
+__all__ = ["WRENCH_COLUMNS", "WRENCH_SD_COLUMNS", "joint_columns", "columns_for"]
 
 #: the wrench columns, in order (base frame, [f; m] at the TCP)
 WRENCH_COLUMNS = ("fx_N", "fy_N", "fz_N", "mx_Nm", "my_Nm", "mz_Nm")
-_OPTIONAL = ("sigma", "bracket")  # bracket: 1 = read unloaded-loaded-unloaded (campaign option)
+#: the optional standard deviations of a measured wrench (per experiment, >= 0; 0 = exactly known)
+WRENCH_SD_COLUMNS = tuple(f"sd_{c}" for c in WRENCH_COLUMNS)
+_OPTIONAL = ("sigma", "bracket") + WRENCH_SD_COLUMNS  # bracket: 1 = read unloaded-loaded-unloaded (campaign option)
 _WRENCH_RE = re.compile(r"^(f[xyz]|m[xyz])(_.*)?$", re.IGNORECASE)
 _JOINT_RE = re.compile(r"^q(\d+)(_.*)?$", re.IGNORECASE)
 
@@ -44,10 +47,11 @@ def joint_columns(n: int) -> tuple[str, ...]:
     return tuple(f"q{i + 1}_rad" for i in range(n))
 
 
-def columns_for(n: int, *, sigma: bool = False) -> tuple[str, ...]:
-    """The table's columns, in the order written, for an n-joint robot."""
+def columns_for(n: int, *, sigma: bool = False, wrench_sd: bool = False) -> tuple[str, ...]:
+    """The table's columns, in the order written, for an n-joint robot (``bracket``, when
+    present, goes between ``sigma`` and the wrench-sd columns)."""
     cols = ("experiment",) + joint_columns(n) + WRENCH_COLUMNS + ("sensor", "component", "value")
-    return cols + (("sigma",) if sigma else ())
+    return cols + (("sigma",) if sigma else ()) + (WRENCH_SD_COLUMNS if wrench_sd else ())
 
 
 
@@ -166,6 +170,11 @@ def _check_columns(columns, n: int, path) -> bool:
     for c in cols:
         if c not in allowed:
             raise DataError(f"{_where(path, col=c)}: unknown column (allowed: {', '.join(required)}, {', '.join(_OPTIONAL)})")
+    sd_have = [c for c in WRENCH_SD_COLUMNS if c in seen]
+    if sd_have and len(sd_have) != len(WRENCH_SD_COLUMNS):
+        missing = next(c for c in WRENCH_SD_COLUMNS if c not in seen)
+        raise DataError(f"{_where(path, col=missing)}: missing column (a measured wrench has all six sd columns "
+                        f"{' '.join(WRENCH_SD_COLUMNS)} or none)")
     return "sigma" in seen
 
 
@@ -216,10 +225,19 @@ def _validate_frame(raw: pd.DataFrame, meta: Meta, path) -> pd.DataFrame:
             i = int(np.argmax(bad))
             raise DataError(f"{_where(path, i, 'bracket')}: bracket must be 0 or 1, got {int(br[i])}")
         out["bracket"] = br
+    has_wsd = WRENCH_SD_COLUMNS[0] in raw.columns
+    if has_wsd:  # the measured wrench's sd per component [N, N m]; 0 = exactly known
+        for c in WRENCH_SD_COLUMNS:
+            sd = _float_column(raw[c], c, path)
+            bad = sd < 0
+            if bad.any():
+                i = int(np.argmax(bad))
+                raise DataError(f"{_where(path, i, c)}: a wrench sd must be >= 0, got {float(sd[i])!r}")
+            out[c] = sd
     frame = pd.DataFrame(out)
     frame["sensor"] = frame["sensor"].astype(object)
-    # one pose and one wrench per experiment
-    pose_cols = list(joint_columns(n) + WRENCH_COLUMNS)
+    # one pose and one wrench (and its sd) per experiment
+    pose_cols = list(joint_columns(n) + WRENCH_COLUMNS + (WRENCH_SD_COLUMNS if has_wsd else ()))
     vals = frame[pose_cols].to_numpy(dtype=np.float64)
     exp = frame["experiment"].to_numpy()
     _, first, inverse = np.unique(exp, return_index=True, return_inverse=True)
@@ -232,8 +250,10 @@ def _validate_frame(raw: pd.DataFrame, meta: Meta, path) -> pd.DataFrame:
         raise DataError(
             f"{_where(path, i, col)}: experiment {int(exp[i])} has {col} = {float(vals[i, j])!r} here but "
             f"{float(vals[i0, j])!r} in row {_row(i0)}; every row of an experiment must carry the same pose and wrench"
+            + (" (and wrench sd)" if has_wsd else "")
         )
-    return frame[list(columns_for(n, sigma=has_sigma)) + (["bracket"] if "bracket" in frame.columns else [])]
+    order = list(columns_for(n, sigma=has_sigma)) + (["bracket"] if "bracket" in frame.columns else [])
+    return frame[order + (list(WRENCH_SD_COLUMNS) if has_wsd else [])]
 
 
 def _n_components(sensor, n: int) -> int:

@@ -3,7 +3,7 @@ r"""The measurement table: the :class:`Dataset` type, CSV/Parquet I/O, building 
 One row per scalar reading (long format)::
 
     experiment, q1_rad .. qn_rad, fx_N, fy_N, fz_N, mx_Nm, my_Nm, mz_Nm,
-    sensor, component, value[, sigma]
+    sensor, component, value[, sigma][, bracket][, sd_fx_N .. sd_mz_Nm]
 
 - ``experiment`` (int): one test = one pose and one load; every row of an experiment
   carries the same joint values and wrench.
@@ -16,6 +16,12 @@ One row per scalar reading (long format)::
 - ``value``: the differential reading, loaded − unloaded, in SI (m or rad).
 - ``sigma`` (optional): the reading's standard deviation, SI, > 0; an empty cell means
   "not given" (NaN in :meth:`Dataset.arrays`).
+- ``sd_fx_N, sd_fy_N, sd_fz_N, sd_mx_Nm, sd_my_Nm, sd_mz_Nm`` (optional, all six or
+  none): the wrench was *measured* (a load cell, the wrist F/T): ``fx_N .. mz_Nm`` is a
+  noisy observation of the true load, w_meas = w_true + η with η ~ N(0, diag(sd²)),
+  per experiment (constant over its rows), sd ≥ 0 [N, N m]; 0 = that component is
+  exactly known (a nominal load). :attr:`Dataset.wrench_sd`; the fit treats the true
+  load as latent (:mod:`stiffbayes.inference.measured_loads`).
 
 What the rows refer to (robot, sensors, loads, prior) is the sidecar TOML beside the
 table, :mod:`stiffbayes.data.sidecar`; the columns and their validation (a
@@ -44,6 +50,7 @@ import pandas as pd
 from stiffbayes._io import atomic_write_many
 from stiffbayes.data.schema import (
     WRENCH_COLUMNS,
+    WRENCH_SD_COLUMNS,
     _n_components,
     _validate_frame,
     _where,
@@ -87,6 +94,8 @@ class DesignArrays(NamedTuple):
     value : (M,) differential reading (loaded − unloaded), SI
     sigma : (M,) per-reading σ from the table, NaN where absent
     sensor_names : tuple of str, the sidecar's sensor names (sidecar order)
+    wrench_sd : (E, 6) sd of each experiment's measured wrench [N, N m] (0 = exact), or
+        None when the table has no wrench-sd columns (every load nominal)
     """
 
     q: np.ndarray
@@ -97,6 +106,7 @@ class DesignArrays(NamedTuple):
     value: np.ndarray
     sigma: np.ndarray
     sensor_names: tuple
+    wrench_sd: np.ndarray | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -123,6 +133,17 @@ class Dataset:
         """Whether the table has a ``sigma`` column."""
         return "sigma" in self.frame.columns
 
+    @property
+    def wrench_sd(self) -> np.ndarray | None:
+        """(E, 6) standard deviations [N, N m] of the measured wrenches (experiments sorted
+        by id, the rows of ``arrays().wrench``; 0 = exactly known), or None when the table
+        has no ``sd_fx_N .. sd_mz_Nm`` columns."""
+        if WRENCH_SD_COLUMNS[0] not in self.frame.columns:
+            return None
+        f = self.frame
+        _, first = np.unique(f["experiment"].to_numpy(dtype=np.int64), return_index=True)
+        return f[list(WRENCH_SD_COLUMNS)].to_numpy(dtype=np.float64)[first]
+
     def arrays(self) -> DesignArrays:
         """The table as :class:`DesignArrays` (experiments sorted by id)."""
         f = self.frame
@@ -144,6 +165,7 @@ class Dataset:
             value=f["value"].to_numpy(dtype=np.float64),
             sigma=sigma,
             sensor_names=names,
+            wrench_sd=self.wrench_sd,
         )
 
     def experiment_ids(self) -> np.ndarray:
@@ -298,6 +320,7 @@ def make_dataset(
     robot_ref: str | None = None,
     loads: Mapping | None = None,
     prior: Mapping | None = None,
+    wrench_sd=None,
 ) -> Dataset:
     """Build a validated :class:`Dataset` from arrays.
 
@@ -318,6 +341,9 @@ def make_dataset(
         How the sidecar names the robot; default ``robot.name`` when that is a built-in
         robot (a robot that is not must be given a ``robot_ref`` path to its TOML).
     loads, prior : optional sidecar tables (see :class:`Meta`).
+    wrench_sd : (E, 6), optional
+        The sd [N, N m] of each measured wrench (>= 0; 0 = exact): writes the
+        ``sd_fx_N .. sd_mz_Nm`` columns.
     """
     if isinstance(robot, (str, os.PathLike)):
         robot_ref = str(robot) if robot_ref is None else robot_ref
@@ -341,6 +367,10 @@ def make_dataset(
     e = q.shape[0]
     if wrench.shape != (e, 6):
         raise ConfigurationError(f"argument 'wrench': expected shape ({e}, 6), got {wrench.shape}")
+    if wrench_sd is not None:
+        wrench_sd = np.asarray(wrench_sd, dtype=np.float64)
+        if wrench_sd.shape != (e, 6):
+            raise ConfigurationError(f"argument 'wrench_sd': expected shape ({e}, 6), got {wrench_sd.shape}")
     ids = np.arange(e) if experiment_ids is None else np.asarray(experiment_ids)
     if ids.shape != (e,) or len(np.unique(ids)) != e:
         raise ConfigurationError(f"argument 'experiment_ids': expected {e} distinct integers")
@@ -348,7 +378,7 @@ def make_dataset(
     for name in readings:
         if name not in sensors:
             raise ConfigurationError(f"argument 'readings': unknown sensor {name!r} (sensors: {', '.join(sensors)})")
-    rows: dict[str, list] = {c: [] for c in columns_for(n, sigma=sigma is not None)}
+    rows: dict[str, list] = {c: [] for c in columns_for(n, sigma=sigma is not None, wrench_sd=wrench_sd is not None)}
     for name, vals in readings.items():
         m = _n_components(sensors[name], n)
         vals = np.asarray(vals, dtype=np.float64)
@@ -374,6 +404,9 @@ def make_dataset(
                 rows["value"].append(vals[i, c])
                 if sig is not None:
                     rows["sigma"].append(sig[i, c])
+                if wrench_sd is not None:
+                    for j, col in enumerate(WRENCH_SD_COLUMNS):
+                        rows[col].append(wrench_sd[i, j])
     frame = pd.DataFrame(rows)
     meta = Meta(
         robot=robot,

@@ -68,6 +68,8 @@ import warnings
 import numpy as np
 from scipy import special, stats
 
+from stiffbayes.errors import ConfigurationError
+
 __all__ = [
     "model_checks",
     "ppc_chi2",
@@ -297,6 +299,38 @@ def _psis_residuals(y, mu, sigma, loglik):
     return fn
 
 
+def moment_loo_residuals(y, mu, sigma):
+    r"""LOO-standardized residuals from the posterior moments of the means, any model.
+
+    In the linear-Gaussian model the leave-one-out residual is e_i / (1 − h_i) with
+    variance σ_i² / (1 − h_i), h_i = Var(μ_i) / σ_i² the reading's leverage, so
+
+    .. math:: r_i = \frac{y_i - \mathbb E\,\mu_i}{\sqrt{\mathbb E\,\sigma_i^2 - \operatorname{Var}\mu_i}}
+
+    from the draws' mean and variance of μ_i alone: no importance weights, so it holds
+    where PSIS does not (Pareto k̂ > 0.7, e.g. the repeated draws of an importance-resampled
+    Laplace fit). The denominator is floored at 5 % of E σ² (a reading that alone
+    determines a parameter).
+    """
+    mu = np.asarray(mu, np.float64)
+    e_s2 = np.mean(np.broadcast_to(np.asarray(sigma, np.float64) ** 2, mu.shape), axis=0)
+    den = np.maximum(e_s2 - np.var(mu, axis=0), 0.5 * e_s2)
+    return (np.asarray(y, np.float64) - mu.mean(axis=0)) / np.sqrt(den)
+
+
+def _with_moments(residuals, r_mom, bad):
+    """``residuals(flagged)`` with the readings of unreliable PSIS (``bad``) taken from ``r_mom``."""
+    if not np.any(bad):
+        return residuals
+
+    def fn(flagged):
+        r = np.asarray(residuals(flagged), np.float64).copy()
+        r[bad] = r_mom[bad]
+        return r
+
+    return fn
+
+
 def outlier_threshold(m: int, alpha: float = ALPHA_OUTLIER) -> float:
     r"""z_α = Φ⁻¹(1 − α / (2 m)): the |residual| one of m N(0, 1) readings exceeds with probability ≤ α."""
     return float(stats.norm.isf(alpha / (2 * max(int(m), 1))))
@@ -407,13 +441,25 @@ def _exact_mean_fn():
     return jax.jit(jax.vmap(lambda d, lk, ls: predict_mean(d, lk, ls, forward="exact"), in_axes=(None, 0, 0)))
 
 
-def _draw_arrays(design, samples, cfg, seed=0):
-    """(mu (S, m), sigma (S, m), chains) of the real rows for the draws of ``samples``."""
+def _own_model(cfg) -> bool:
+    """True for a model other than vjm without nuisance (its means come from tracing the model)."""
+    return getattr(cfg, "model_name", "vjm") != "vjm" or bool(getattr(cfg, "nuisance", ()))
+
+
+def _draw_arrays(design, samples, cfg, seed=0, prior=None):
+    """(mu (S, m), sigma (S, m), chains) of the real rows for the draws of ``samples``.
+
+    vjm: mu = H x (or the exact forward model); the other models of
+    :mod:`stiffbayes.inference.models` and any nuisance terms: their own means, by
+    tracing the fit's model at each draw (:func:`stiffbayes.inference.idata.predictive_moments`).
+    """
+    from stiffbayes.inference.models import EXTRA_SITES
+
     rows = design.rows()
     lk = np.asarray(samples["log_k"], np.float64)
     c = lk.shape[0] if lk.ndim == 3 else 1
     flat = {k: np.asarray(v, np.float64).reshape((-1,) + np.asarray(v).shape[(2 if lk.ndim == 3 else 1):])
-            for k, v in samples.items() if k in ("log_k", "sigma", "load_scale")}
+            for k, v in samples.items() if k in ("log_k", "sigma", "load_scale") + EXTRA_SITES}
     s = flat["log_k"].shape[0]
     if s > LOO_DRAWS:  # evenly thinned (keeps every chain's share)
         step = -(-s // LOO_DRAWS)
@@ -423,6 +469,11 @@ def _draw_arrays(design, samples, cfg, seed=0):
         keep = np.sort(np.random.default_rng(seed).choice(s, EXACT_DRAWS, replace=False))
         flat = {k: v[keep] for k, v in flat.items()}
         s, c = EXACT_DRAWS, 1
+    if _own_model(cfg):
+        from stiffbayes.inference.idata import predictive_moments
+
+        mu, sig = predictive_moments(design, prior, cfg, flat)
+        return mu, np.array(sig), c, flat
     if cfg.forward == "exact":
         import jax.numpy as jnp
 
@@ -437,6 +488,11 @@ def _draw_arrays(design, samples, cfg, seed=0):
     if "sigma" in flat and not np.all(known):
         slot = np.asarray(design.sigma_slot)[rows]
         sig[:, ~known] = flat["sigma"][:, slot[~known]]
+    if getattr(design, "load_noise", None) is not None:  # a measured load's error, integrated out (measured_loads)
+        v = np.einsum("mkn,sn->smk", np.asarray(design.load_noise, np.float64)[rows], np.exp(-flat["log_k"]))
+        if "load_scale" in flat:
+            v = v * flat["load_scale"][:, np.asarray(design.load_case)[rows]][:, :, None]
+        sig = np.sqrt(sig**2 + np.sum(v * v, axis=2))
     return mu, sig, c, flat
 
 
@@ -472,7 +528,9 @@ def model_checks(design, samples, cfg, *, prior=None, covariates=None, experimen
     names = list(design.sensor_names)
     n_exp = int(exp.max()) + 1 if m else 0
     ids = np.arange(n_exp) if experiment_ids is None else np.asarray(experiment_ids)
-    mu, sig, _, flat = _draw_arrays(design, samples, cfg, seed)
+    if _own_model(cfg) and prior is None:
+        raise ConfigurationError(f"model_checks: model {cfg.model_name!r} (or its nuisance terms) needs the fit's prior")
+    mu, sig, _, flat = _draw_arrays(design, samples, cfg, seed, prior)
     p, pg, _ = ppc_chi2(y, mu, sig, sens, likelihood=cfg.likelihood, nu=cfg.nu, seed=seed)
     p_sensor = {names[int(k)]: v for k, v in pg.items()}
     r = standardized_residuals(y, mu, sig)
@@ -483,7 +541,7 @@ def model_checks(design, samples, cfg, *, prior=None, covariates=None, experimen
     k = loo["pareto_k"]
     thr = outlier_threshold(m)
     idx = np.flatnonzero(np.asarray(design.identified))
-    if cfg.forward == "linear" and cfg.likelihood == "normal" and "load_scale" not in flat and idx.size:
+    if cfg.forward == "linear" and cfg.likelihood == "normal" and "load_scale" not in flat and not _own_model(cfg) and idx.size:
         # the linear-Gaussian model: LOO in closed form (PSIS misjudges the others once a
         # gross outlier has pulled the posterior, its k̂ > 1; the draws' own moments of x
         # are useless for a weakly identified joint, whose x is far from Gaussian)
@@ -498,8 +556,11 @@ def model_checks(design, samples, cfg, *, prior=None, covariates=None, experimen
         loo["residual_loo"] = residuals(())
         loo_kind = "gaussian"
     else:
-        residuals = _psis_residuals(y, mu_t, sig_t, ll)
-        loo_kind = "psis"
+        # PSIS where its k̂ says it is reliable, the moment form (moment_loo_residuals) where not
+        bad = np.asarray(k) > KHAT_BAD
+        residuals = _with_moments(_psis_residuals(y, mu_t, sig_t, ll), moment_loo_residuals(y, mu, sig), bad)
+        loo["residual_loo"] = residuals(())
+        loo_kind = "psis" if not np.any(bad) else "psis+moments"
     out_rows, r_loo = find_outliers(residuals, loo["residual_loo"], thr)
     outliers = sorted({int(ids[exp[i]]) for i in out_rows})
     bad_k = np.flatnonzero(k > KHAT_BAD)
@@ -535,6 +596,7 @@ def model_checks(design, samples, cfg, *, prior=None, covariates=None, experimen
     if diagnosis is not None:
         reasons.append(diagnosis)
     n_par = int(np.sum(np.asarray(design.identified))) + len(design.infer_names) + (design.n_load_cases_real if "load_scale" in flat else 0)
+    n_par += sum(int(np.prod(v.shape[1:])) for k, v in flat.items() if k not in ("log_k", "sigma", "load_scale"))  # the models' own
     checkable = m - n_par >= MIN_DOF
     note = None
     if not checkable:

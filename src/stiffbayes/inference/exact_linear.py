@@ -57,6 +57,9 @@ def exact_linear_posterior(design: Design, prior: Prior):
 def _exact_linear(design, prior, cfg, num_draws, seed):
     if cfg.forward != "linear" or cfg.likelihood != "normal" or cfg.load_scale_sd is not None:
         raise ConfigurationError("method 'exact-linear' needs forward='linear', likelihood='normal' and no load_scale_sd")
+    if getattr(design, "load_noise", None) is not None:
+        raise ConfigurationError("method 'exact-linear': the table's loads are measured (sd_fx_N .. sd_mz_Nm), which is not "
+                                 "conjugate; use nuts, laplace or emcee")
     idx, mean, cov = exact_linear_posterior(design, prior)
     rng = np.random.default_rng(seed)
     n = design.n_joints

@@ -308,22 +308,30 @@ def _raw_from_arrays(arrays, sensors):
         if s is not None:
             sel = (sens == si) & ~np.isfinite(sig)
             sig[sel] = float(s)
+    wsd = getattr(arrays, "wrench_sd", None)
     return _Raw((np.asarray(arrays.q, float), np.asarray(arrays.wrench, float), np.asarray(arrays.experiment, int), sens.astype(int),
-                 np.asarray(arrays.component, int), np.asarray(arrays.value, float), sig, None))
+                 np.asarray(arrays.component, int), np.asarray(arrays.value, float), sig, None,
+                 None if wsd is None else np.asarray(wsd, float)))
 
 
 def _merge_arrays(raw, arrays):
-    q, w, e, s, c, v, sig, H = raw
+    q, w, e, s, c, v, sig, H = raw[:8]
     sig_new = np.asarray(arrays.sigma, dtype=np.float64)
+    # a measured wrench's sd (measured_loads): 0 where the other side's loads are nominal
+    wsd_old, wsd_new = (raw[8] if len(raw) > 8 else None), getattr(arrays, "wrench_sd", None)
+    wsd = None if wsd_old is None and wsd_new is None else np.concatenate(
+        [np.zeros((q.shape[0], 6)) if wsd_old is None else wsd_old,
+         np.zeros((np.asarray(arrays.q).shape[0], 6)) if wsd_new is None else np.asarray(wsd_new, float)])
     return _Raw((np.concatenate([q, arrays.q]), np.concatenate([w, arrays.wrench]), np.concatenate([e, np.asarray(arrays.experiment) + q.shape[0]]),
                  np.concatenate([s, arrays.sensor]), np.concatenate([c, arrays.component]), np.concatenate([v, arrays.value]),
-                 np.concatenate([sig, sig_new]), H))
+                 np.concatenate([sig, sig_new]), H, wsd))
 
 
 def _design_from_raw(robot, sensors, raw, prior, names):
     from stiffbayes.inference.model import _load_cases
 
-    q, w, e, s, c, v, sig, H_old = raw
+    q, w, e, s, c, v, sig, H_old = raw[:8]
+    wsd = raw[8] if len(raw) > 8 else None
     sig = sig.copy()
     n = robot.n_joints
     H = np.zeros((v.shape[0], n))
@@ -340,9 +348,12 @@ def _design_from_raw(robot, sensors, raw, prior, names):
         used = np.unique(e[rows])
         h = _design_rows(robot, sensor, q[used], w[used])
         H[rows] = h[np.searchsorted(used, e[rows]), c[rows]]
-    raw_h = _Raw(tuple(raw[:6]) + (sig, H))
+    raw_h = _Raw(tuple(raw[:6]) + (sig, H, wsd))
     # linear model only: load cases by force magnitude (no exact geometry needed)
     cases = _load_cases(np.linalg.norm(w[:, :3], axis=1))
+    from stiffbayes.inference.measured_loads import load_noise_rows
+
+    noise = load_noise_rows(robot, sensors, names, q, wsd, e, s, c)
     d = design_from_rows(H, v, prior=prior, sensor=s, sigma=sig, sensor_names=names, load_case=cases[e], experiment=e, component=c,
-                         robot=robot, pad=True)
+                         robot=robot, pad=True, load_noise=noise)
     return d, raw_h

@@ -20,6 +20,8 @@ for the linear forward model (seed 000 eq. 94-98, generalised to partial sensors
   σ_i is the row's ``sigma`` column if present, else the sensor's sidecar ``sigma``,
   else the sensor's inferred σ_s ~ LogNormal(log σ_med, t²) (or HalfNormal,
   :mod:`stiffbayes.inference.priors`).
+- Measured loads: when the table gives the wrench's sd (``sd_fx_N .. sd_mz_Nm``), the
+  true load is latent and integrated out (:mod:`stiffbayes.inference.measured_loads`).
 - Uncertain load: with ``load_scale_sd`` set, each load case l (one of the
   sidecar's ``[loads.NAME]`` matched to the experiment's wrench, else experiments
   whose applied force has the same magnitude, e.g. one hanging mass) has a factor
@@ -124,6 +126,8 @@ class Design(eqx.Module):
     sensors : the sensors (tuple, order of ``sensor_names``) for ``forward="exact"``
     extra : dict of the arrays of a model other than vjm, or of nuisance terms
         (:func:`stiffbayes.inference.models.attach_model`); None for vjm
+    load_noise : (M, 6, n) L_i = D_e^{1/2} T_i of a measured load
+        (:mod:`stiffbayes.inference.measured_loads`), None when every load is nominal
     sensor_names, infer_names : static tuples of names (compared by length only)
     n_load_cases : static int, padded number of load cases L
     """
@@ -147,6 +151,7 @@ class Design(eqx.Module):
     robot: object = None
     sensors: tuple = ()
     extra: object = None
+    load_noise: object = None
     sensor_names: tuple = eqx.field(static=True, default=())
     infer_names: tuple = eqx.field(static=True, default=())
     n_load_cases: int = eqx.field(static=True, default=1)
@@ -228,6 +233,7 @@ def design_from_rows(
     robot=None,
     sensors=(),
     pad: bool | int = True,
+    load_noise=None,
 ) -> Design:
     """Build a :class:`Design` from linear rows (the core builder; SI units).
 
@@ -237,6 +243,7 @@ def design_from_rows(
     prior : the prior (used for the σ placeholder of the identifiability test)
     sensor : (m,) sensor index (default 0); sigma : (m,) known σ, NaN = infer
     load_case : (m,) load-case index (default all 0)
+    load_noise : (m, 6, n), optional, a measured load's rows (:mod:`stiffbayes.inference.measured_loads`)
     pad : True (bucketed length), False (no padding) or an explicit length
     """
     H = np.asarray(H, dtype=np.float64)
@@ -309,6 +316,7 @@ def design_from_rows(
         offset_tool=padexp(offset_tool),
         robot=robot,
         sensors=tuple(sensors) if geometry else (),
+        load_noise=None if load_noise is None else padrows(np.asarray(load_noise, np.float64), 0.0),
         sensor_names=_Names(names),
         infer_names=_Names(infer_names),
         n_load_cases=max(l_size, 1),
@@ -448,6 +456,9 @@ def design_from_arrays(
         i = int(np.argmax(np.isfinite(row_sigma) & (row_sigma <= 0)))
         raise DataError(f"{where}: row {i}: sigma must be > 0 for a fit, got {row_sigma[i]}")
     force, point, cases = _force_and_point(robot, q, wrench, loads)
+    from stiffbayes.inference.measured_loads import load_noise_rows
+
+    noise = load_noise_rows(robot, sensors, names, q, getattr(arrays, "wrench_sd", None), exp_idx, sens_idx, comp, where=where)
     return design_from_rows(
         H,
         value,
@@ -464,6 +475,7 @@ def design_from_arrays(
         robot=robot,
         sensors=tuple(_strip_sigma(sensors[s]) for s in names) if forward == "exact" else (),
         pad=pad,
+        load_noise=noise,
     )
 
 
@@ -647,6 +659,12 @@ def stiffness_model(
         from stiffbayes.inference.models import model_mean
 
         mean = model_mean(design, log_k, load_scale, model=model, nuisance=nuisance)
+    if design.load_noise is not None:  # a measured load: its error integrated out (measured_loads)
+        from stiffbayes.inference.measured_loads import correlation_logdensity, marginal_variance
+
+        if observations is not None and likelihood == "normal":
+            numpyro.factor("load_noise", correlation_logdensity(design, observations, mean, sig, log_k, load_scale))
+        sig = jnp.sqrt(marginal_variance(design, log_k, sig, load_scale))
     if likelihood == "normal":
         noise = dist.Normal(mean, sig)
     elif likelihood == "student_t":
