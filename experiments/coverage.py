@@ -17,9 +17,11 @@
 Usage::
 
     .venv/bin/python experiments/coverage.py [--n 200] [--methods nuts,laplace,exact-linear]
-        [--out experiments/results]
+        [--out experiments/results] [--workers N | --scheduler tcp://host:8786 | --serial]
 
-writes ``coverage.json`` and ``coverage.png``.
+runs the replicates of 1 and 2 on a local Dask cluster (one worker per core) unless
+``--serial`` or ``--scheduler`` says otherwise (experiments/_replicates.py; the results
+are bit-identical either way: ``replicates_sha256`` in the JSON); writes ``coverage.json`` and ``coverage.png``.
 """
 
 from __future__ import annotations
@@ -31,7 +33,13 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
+if str(Path(__file__).resolve().parent) not in sys.path:  # _replicates.py lies beside this script
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _replicates  # noqa: E402 - the replicate runner (serial, LocalCluster or a Dask scheduler)
+
+_replicates.pin_threads()  # the workers' thread settings here too, before NumPy/JAX load: same bits serial or not
+
+import numpy as np  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 K_TRUE = np.array([1.3e5, 9.0e4, 6.0e4, 1.6e4, 1.2e4, 1.0e4])
@@ -62,33 +70,38 @@ def exact_readings(n_exp: int, *, seed: int = 7, offset=(0.1, 0.0, 0.05)):
     return data.make_dataset(robot, {"tracker": tr}, q, np.array(ws), {"tracker": np.array(vals)}, loads={"pull": pull, "mass": mass})
 
 
-def replicate_designs(ds, n: int, seed: int):
-    """The design of ``ds`` and n noisy replicates of its values: (design, prior, values (n, m))."""
+def _coverage_replicate(design, prior, y0, method, sizes, seed, n, prob, i):
+    """Replicate i of the coverage study: (covered (6,), relative half-width (6,)).
+
+    Its noise is row i of the study's one (n, m) normal draw (seeded ``seed``) and its fit
+    is seeded ``seed + i``: a function of i alone, wherever it runs.
+    """
+    from stiffbayes.inference.fits import sample_design
+
+    noise = SIGMA * np.random.default_rng(seed).standard_normal((n, y0.size))[i]
+    samples, _, _ = sample_design(design.with_values(y0 + noise), prior, method=method, seed=seed + i, **sizes)
+    k = np.exp(samples["log_k"].reshape(-1, 6))
+    lo, med, hi = np.quantile(k, [(1 - prob) / 2, 0.5, (1 + prob) / 2], axis=0)
+    return (lo <= K_TRUE) & (K_TRUE <= hi), (hi - lo) / (2 * med)
+
+
+def coverage(method: str, n: int, seed: int, prob: float = 0.95, nuts=None, replicates=None):
+    """Coverage of the 95 % intervals over n replicates; ``replicates``: map_replicates options (serial)."""
+    import functools
+
     from stiffbayes.inference.model import design_from_dataset
     from stiffbayes.inference.priors import default_prior
 
+    ds = exact_readings(40)
     prior = default_prior(ds.meta.robot)
     design = design_from_dataset(ds, prior)
     y0 = np.asarray(design.value)[design.rows()]
-    noise = SIGMA * np.random.default_rng(seed).standard_normal((n, y0.size))
-    return design, prior, y0[None] + noise
-
-
-def coverage(method: str, n: int, seed: int, prob: float = 0.95, nuts=None):
-    from stiffbayes.inference.fits import sample_design
-
-    design, prior, ys = replicate_designs(exact_readings(40), n, seed)
     sizes = (nuts or dict(num_chains=4, num_samples=500, num_warmup=500)) if method in ("nuts", "emcee") else dict(num_chains=1, num_samples=4000)
-    lo_q, hi_q = (1 - prob) / 2, (1 + prob) / 2
-    hits = np.zeros((n, 6), bool)
-    widths = np.zeros((n, 6))
     t0 = time.perf_counter()
-    for i in range(n):
-        samples, _, _ = sample_design(design.with_values(ys[i]), prior, method=method, seed=seed + i, **sizes)
-        k = np.exp(samples["log_k"].reshape(-1, 6))
-        lo, med, hi = np.quantile(k, [lo_q, 0.5, hi_q], axis=0)
-        hits[i] = (lo <= K_TRUE) & (K_TRUE <= hi)
-        widths[i] = (hi - lo) / (2 * med)
+    fn = functools.partial(_coverage_replicate, design, prior, y0, method, sizes, seed, n, prob)
+    reps = _replicates.map_replicates(fn, range(n), **(replicates or {"serial": True}))
+    hits = np.array([r[0] for r in reps]).reshape(n, 6)
+    widths = np.array([r[1] for r in reps]).reshape(n, 6)
     from scipy import stats
 
     band = stats.binom.interval(0.99, n, prob)
@@ -102,30 +115,47 @@ def coverage(method: str, n: int, seed: int, prob: float = 0.95, nuts=None):
         "band_99": [int(band[0]), int(band[1])],
         "inside_band": bool(np.all((count >= band[0]) & (count <= band[1]))),
         "mean_rel_halfwidth": widths.mean(0).tolist(),
+        "replicates_sha256": _replicates.digest(reps),
         "wall_s": time.perf_counter() - t0,
     }
 
 
-def concentration(sizes=(5, 10, 20, 40, 80, 160), n_rep: int = 50, seed: int = 11):
-    """Mean relative half-width and error vs the number of experiments (exact-linear)."""
+def _concentration_replicate(designs, prior, y0s, seed, n_rep, sizes, flat):
+    """Replicate ``flat = s * n_rep + i`` of the concentration study: (rel. half-width, |log error|)."""
     from stiffbayes.inference.fits import sample_design
 
-    full = exact_readings(max(sizes), seed=13)
-    out = []
-    for e in sizes:
-        from stiffbayes.data import table as data
+    s, i = divmod(flat, n_rep)
+    e, design, y0 = sizes[s], designs[s], y0s[s]
+    y = y0 + SIGMA * np.random.default_rng(seed + e).standard_normal((n_rep, y0.size))[i]
+    samples, _, _ = sample_design(design.with_values(y), prior, method="exact-linear", num_chains=1, num_samples=2000, seed=i)
+    k = np.exp(samples["log_k"].reshape(-1, 6))
+    lo, med, hi = np.quantile(k, [0.025, 0.5, 0.975], axis=0)
+    return (hi - lo) / (2 * med), np.abs(np.log(med / K_TRUE))
 
+
+def concentration(sizes=(5, 10, 20, 40, 80, 160), n_rep: int = 50, seed: int = 11, replicates=None):
+    """Mean relative half-width and error vs the number of experiments (exact-linear)."""
+    import functools
+
+    from stiffbayes.data import table as data
+    from stiffbayes.inference.model import design_from_dataset
+    from stiffbayes.inference.priors import default_prior
+
+    full = exact_readings(max(sizes), seed=13)
+    prior = default_prior(full.meta.robot)
+    designs, y0s = [], []
+    for e in sizes:
         sub = data.Dataset(frame=full.frame[full.frame.experiment < e].reset_index(drop=True), meta=full.meta)
-        design, prior, ys = replicate_designs(sub, n_rep, seed + e)
-        rel, err = [], []
-        for i in range(n_rep):
-            samples, _, _ = sample_design(design.with_values(ys[i]), prior, method="exact-linear", num_chains=1, num_samples=2000, seed=i)
-            k = np.exp(samples["log_k"].reshape(-1, 6))
-            lo, med, hi = np.quantile(k, [0.025, 0.5, 0.975], axis=0)
-            rel.append((hi - lo) / (2 * med))
-            err.append(np.abs(np.log(med / K_TRUE)))
+        designs.append(design_from_dataset(sub, prior))
+        y0s.append(np.asarray(designs[-1].value)[designs[-1].rows()])
+    fn = functools.partial(_concentration_replicate, designs, prior, y0s, seed, n_rep, tuple(sizes))
+    reps = _replicates.map_replicates(fn, range(len(sizes) * n_rep), **(replicates or {"serial": True}))
+    out = []
+    for s, e in enumerate(sizes):
+        rel = [r[0] for r in reps[s * n_rep:(s + 1) * n_rep]]
+        err = [r[1] for r in reps[s * n_rep:(s + 1) * n_rep]]
         out.append({"n_experiments": e, "n_readings": 3 * e, "mean_rel_halfwidth": np.mean(rel, 0).tolist(), "mean_abs_log_error": np.mean(err, 0).tolist()})
-    return out
+    return out, _replicates.digest(reps)
 
 
 def uninformed(seed: int = 3):
@@ -185,16 +215,21 @@ def main(argv=None) -> int:
     ap.add_argument("--methods", default="nuts,laplace,exact-linear")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=str(RESULTS))
+    ap.add_argument("--name", default="coverage", help="stem of the JSON and PNG written (default coverage)")
+    _replicates.add_arguments(ap)
     a = ap.parse_args(argv)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    res = {"k_true": K_TRUE.tolist(), "sigma": SIGMA, "coverage": []}
-    for m in a.methods.split(","):
-        c = coverage(m, a.n, a.seed)
-        res["coverage"].append(c)
-        print(f"{m:13s} covered {c['covered']} of {a.n} (99 % band {c['band_99']}): {'inside' if c['inside_band'] else 'OUTSIDE'}"
-              f"  [{c['wall_s']:.0f} s]", flush=True)
-    res["concentration"] = concentration()
+    opts = _replicates.options(a)
+    res = {"k_true": K_TRUE.tolist(), "sigma": SIGMA, "replicates_ran": _replicates.describe(opts), "coverage": []}
+    t_start = time.perf_counter()
+    with _replicates.session(opts) as rep:
+        for m in a.methods.split(","):
+            c = coverage(m, a.n, a.seed, replicates=rep)
+            res["coverage"].append(c)
+            print(f"{m:13s} covered {c['covered']} of {a.n} (99 % band {c['band_99']}): {'inside' if c['inside_band'] else 'OUTSIDE'}"
+                  f"  [{c['wall_s']:.0f} s]", flush=True)
+        res["concentration"], res["concentration_sha256"] = concentration(replicates=rep)
     for c in res["concentration"]:
         print(f"{c['n_readings']:4d} readings: mean rel. half-width {np.round(c['mean_rel_halfwidth'], 3).tolist()}")
     res["uninformed"] = uninformed()
@@ -208,9 +243,11 @@ def main(argv=None) -> int:
     print(f"half-width ~ N^{slope:.2f} (1/sqrt(N): -0.5)")
     ok = all(c["inside_band"] for c in res["coverage"]) and not u["identified"][5] and abs(u["posterior_sd_log_k6"] / u["prior_sd_log_k6"] - 1) < 0.1
     res["all_pass"] = bool(ok)
-    (out / "coverage.json").write_text(json.dumps(res, indent=1) + "\n")
-    plot(res, out / "coverage.png")
-    print(f"all checks pass: {ok}; wrote {out / 'coverage.json'} and {out / 'coverage.png'}")
+    res["wall_s"] = time.perf_counter() - t_start
+    print(f"study wall time {res['wall_s']:.1f} s ({res['replicates_ran']})")
+    (out / f"{a.name}.json").write_text(json.dumps(res, indent=1) + "\n")
+    plot(res, out / f"{a.name}.png")
+    print(f"all checks pass: {ok}; wrote {out / (a.name + '.json')} and {out / (a.name + '.png')}")
     return 0 if ok else 1
 
 

@@ -21,6 +21,11 @@ Usage::
 
     .venv/bin/python experiments/sbc.py [--method nuts|laplace|exact-linear] [--n 100]
         [--draws 99] [--bins 10] [--seed 0] [--no-importance] [--out experiments/results]
+        [--workers N | --scheduler tcp://host:8786 | --serial]
+
+The data sets are fitted on a local Dask cluster (one worker per core) unless
+``--serial`` or ``--scheduler`` says otherwise (experiments/_replicates.py); each is
+seeded by its index, so the ranks are the same bit for bit however they ran.
 
 writes ``sbc_<method>.json`` (per parameter: χ², p, counts; pass/fail) and
 ``sbc_<method>.png`` (rank histograms with the 99 % band of a uniform count).
@@ -34,7 +39,13 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
+if str(Path(__file__).resolve().parent) not in sys.path:  # _replicates.py lies beside this script
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _replicates  # noqa: E402 - the replicate runner (serial, LocalCluster or a Dask scheduler)
+
+_replicates.pin_threads()  # the workers' thread settings here too, before NumPy/JAX load: same bits serial or not
+
+import numpy as np  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -109,8 +120,23 @@ def chi2_uniform(ranks: np.ndarray, n_draws: int, bins: int):
     return counts, chi2, float(stats.chi2.sf(chi2, bins - 1))
 
 
+def _sbc_replicate(design, prior, sims, method, sizes, n_draws, seed, i):
+    """Data set i of SBC: (ranks, divergences, Pareto k̂ or None); its fit is seeded ``seed + 1000 + i``."""
+    from stiffbayes.inference.fits import sample_design
+
+    d = design.with_values(sims["obs"][i])
+    samples, stats, info = sample_design(d, prior, method=method, seed=seed + 1000 + i, **sizes)
+    draws = samples["log_k"].reshape(-1, design.n_joints)
+    truth = sims["log_k"][i]
+    if "sigma" in samples:
+        draws = np.concatenate([draws, np.log(samples["sigma"].reshape(draws.shape[0], -1))], axis=1)
+        truth = np.concatenate([truth, np.log(sims["sigma"][i])])
+    div = int(np.sum(stats["diverging"])) if "diverging" in stats else 0
+    return ranks_of(draws, truth, n_draws), div, info.get("laplace_psis_khat")
+
+
 def run_sbc(method="nuts", *, n=100, n_draws=99, bins=10, seed=0, prior_kind=None, nuts=None, progress=False,
-            sigma_known=None, fit_prior=None, importance=None):
+            sigma_known=None, fit_prior=None, importance=None, replicates=None):
     """Run SBC; returns a JSON-ready dict (module docstring).
 
     ``sigma_known``: the tracker's σ [m] is known (default: inferred, except for
@@ -118,8 +144,9 @@ def run_sbc(method="nuts", *, n=100, n_draws=99, bins=10, seed=0, prior_kind=Non
     are drawn from (a negative control: the ranks must then fail). ``importance``:
     the Laplace fit's importance correction (None: its default, on when σ is
     inferred; False: the plain Gaussian approximation, whose σ ranks fail).
+    ``replicates``: keyword arguments of ``_replicates.map_replicates`` (default: serial).
     """
-    from stiffbayes.inference.fits import sample_design
+    import functools
 
     if prior_kind is None:
         prior_kind = "compliance" if method == "exact-linear" else "moderate"
@@ -129,28 +156,16 @@ def run_sbc(method="nuts", *, n=100, n_draws=99, bins=10, seed=0, prior_kind=Non
     gen_prior, prior = prior, (prior if fit_prior is None else fit_prior)
     sims = simulate(design, gen_prior, n, seed)
     names = [f"log_k[{j + 1}]" for j in range(design.n_joints)] + [f"sigma[{s}]" for s in design.infer_names]
-    ranks = np.zeros((n, len(names)), dtype=int)
     nuts = dict(num_chains=4, num_samples=500, num_warmup=500) if nuts is None else nuts
     sizes = nuts if method in ("nuts", "emcee") else dict(num_chains=1, num_samples=max(1000, 10 * n_draws))
     if method == "laplace" and importance is not None:
         sizes = dict(sizes, importance=importance)
-    divergences, khats = 0, []
     t0 = time.perf_counter()
-    for i in range(n):
-        d = design.with_values(sims["obs"][i])
-        samples, stats, info = sample_design(d, prior, method=method, seed=seed + 1000 + i, **sizes)
-        if info.get("laplace_psis_khat") is not None:
-            khats.append(info["laplace_psis_khat"])
-        draws = samples["log_k"].reshape(-1, design.n_joints)
-        truth = sims["log_k"][i]
-        if "sigma" in samples:
-            draws = np.concatenate([draws, np.log(samples["sigma"].reshape(draws.shape[0], -1))], axis=1)
-            truth = np.concatenate([truth, np.log(sims["sigma"][i])])
-        if "diverging" in stats:
-            divergences += int(np.sum(stats["diverging"]))
-        ranks[i] = ranks_of(draws, truth, n_draws)
-        if progress and (i + 1) % 10 == 0:
-            print(f"  {i + 1}/{n} data sets, {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
+    fn = functools.partial(_sbc_replicate, design, prior, sims, method, sizes, n_draws, seed)
+    reps = _replicates.map_replicates(fn, range(n), progress="SBC" if progress else None, **(replicates or {"serial": True}))
+    ranks = np.array([r[0] for r in reps], dtype=int).reshape(n, len(names))
+    divergences = sum(r[1] for r in reps)
+    khats = [r[2] for r in reps if r[2] is not None]
     params = {}
     for j, nm in enumerate(names):
         counts, chi2, p = chi2_uniform(ranks[:, j], n_draws, bins)
@@ -171,6 +186,7 @@ def run_sbc(method="nuts", *, n=100, n_draws=99, bins=10, seed=0, prior_kind=Non
         "psis_khat": None if not khats else {"median": float(np.median(khats)), "max": float(np.max(khats)),
                                               "above_0.7": int(np.sum(np.asarray(khats) > 0.7))},
         "wall_s": time.perf_counter() - t0,
+        "replicates_sha256": _replicates.digest(reps),
         "parameters": params,
         "all_pass": all(v["pass"] for v in params.values()),
         "ranks": ranks.tolist(),
@@ -218,11 +234,15 @@ def main(argv=None) -> int:
     ap.add_argument("--no-importance", action="store_true",
                     help="laplace: the plain Gaussian approximation, without the importance correction (a control)")
     ap.add_argument("--out", default=str(RESULTS))
+    _replicates.add_arguments(ap)
     a = ap.parse_args(argv)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    res = run_sbc(a.method, n=a.n, n_draws=a.draws, bins=a.bins, seed=a.seed, prior_kind=a.prior, progress=True,
-                  sigma_known=a.sigma_known, importance=False if a.no_importance else None)
+    opts = _replicates.options(a)
+    with _replicates.session(opts) as rep:
+        res = run_sbc(a.method, n=a.n, n_draws=a.draws, bins=a.bins, seed=a.seed, prior_kind=a.prior, progress=True,
+                      sigma_known=a.sigma_known, importance=False if a.no_importance else None, replicates=rep)
+    res["replicates_ran"] = _replicates.describe(opts)
     stem = (f"sbc_{a.method}" + (f"_{a.prior}" if a.prior else "") + ("_sigma_known" if a.sigma_known else "")
             + ("_no_importance" if a.no_importance else ""))
     (out / f"{stem}.json").write_text(json.dumps(res, indent=1) + "\n")
