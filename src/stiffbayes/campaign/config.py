@@ -171,7 +171,7 @@ class CampaignConfig:
     simulation : dict — for a simulated rig: ``k_true`` (n,) [Nm/rad] (hidden from the
         estimator), ``seed`` (noise), ``gravity`` (bool), ``q_noise`` [rad], and
         ``effects`` (the non-ideal effects, :func:`simulation_from_dict`) when any
-    store : Path or None — the store named by the config file
+    store : Path, a database URL (str, a fleet store) or None — the store named by the config file
     source : the config file (or "")
     allowed_drivers : raw ``module:callable`` drivers the command line allowed for this
         session (``--allow-driver``); recorded in a new store, never read back from one
@@ -181,7 +181,7 @@ class CampaignConfig:
     settings: CampaignSettings = dataclasses.field(default_factory=CampaignSettings)
     prior: object = None
     simulation: dict = dataclasses.field(default_factory=dict)
-    store: Path | None = None
+    store: Path | str | None = None
     source: str = ""
     allowed_drivers: tuple = ()
 
@@ -319,8 +319,11 @@ def campaign_config_from_dict(doc: dict, *, where: str = "campaign", base_dir=No
     if "store" in doc:
         if not isinstance(doc["store"], str):
             raise ConfigurationError(f"{where}: key 'store' must be a path")
-        p = Path(doc["store"])
-        store = p if p.is_absolute() else base / p
+        if "://" in doc["store"]:
+            store = doc["store"]  # a database URL (a fleet store: the CLI opens it, stiffbayes.fleet.store_pg)
+        else:
+            p = Path(doc["store"])
+            store = p if p.is_absolute() else base / p
     return CampaignConfig(rig=rig, settings=settings, prior=prior, simulation=sim, store=store, source=where)
 
 
@@ -451,4 +454,4 @@ def config_from_store(store) -> CampaignConfig:
     rig = rig_from_dict(camp["rig"], where=f"{store.path}: campaign rig")
     return CampaignConfig(rig=rig, settings=CampaignSettings.from_dict(cfg["campaign"], where=f"{store.path}: campaign settings"),
                           prior=None if cfg.get("prior") is None else prior_from_dict(cfg["prior"]), simulation=cfg.get("simulation") or {},
-                          store=Path(store.path), source=str(store.path))
+                          store=store.path if hasattr(store.path, "open") else Path(store.path), source=str(store.path))

@@ -295,7 +295,7 @@ def run_campaign(config, store_path=None, *, armed: bool = False, confirm=None, 
     :class:`MeasurementInterrupted`) pauses the campaign with a message, waits for the
     controller (or the operator), reconnects and resumes it from the store.
     """
-    from stiffbayes.campaign.store_lock import session_lock
+    from stiffbayes.campaign.store_lock import store_session
 
     cfg = _campaign.as_campaign_config(config)
     cfg = _allowing(cfg, allow_drivers, cfg.rig.source or cfg.rig.name)
@@ -306,7 +306,7 @@ def run_campaign(config, store_path=None, *, armed: bool = False, confirm=None, 
     path = store_path if store_path is not None else cfg.store
     if path is None:
         raise ConfigurationError("run_campaign: no store path (argument 'store_path' or the config's 'store')")
-    with session_lock(path):  # before anything connects: one session per store
+    with store_session(path):  # before anything connects: one session per store (per robot in a fleet store)
         if armed:
             confirm_armed(cfg.rig, hw, confirm)
         backends = build_backends(cfg, armed=armed, confirmed=armed, prompt=prompt, out=out or _say_default)
@@ -337,14 +337,11 @@ def resume_campaign(store_path, *, armed: bool = False, confirm=None, prompt=Non
     the one the campaign was run with) declares the same ``[hardware.force_rig]`` —
     what the store recorded at its run allows nothing.
     """
-    from stiffbayes.campaign.store import CampaignStore
-    from stiffbayes.campaign.store_lock import session_lock
-    from stiffbayes.campaign.store_schema import StoreError
+    from stiffbayes.campaign.store import open_campaign_store
+    from stiffbayes.campaign.store_lock import store_session
 
-    p = Path(store_path)
-    if not p.is_file():
-        raise StoreError(f"{p}: store file not found")
-    with CampaignStore(p, create=False) as st:
+    p = store_path if hasattr(store_path, "open") else Path(store_path)  # a file, or a fleet store location
+    with open_campaign_store(p, create=False) as st:
         cfg = _campaign.config_from_store(st)
     hw = HardwareConfig.from_rig(cfg.rig)
     allow = tuple(allow_drivers) + (_rig_allowance(rig, hw, p) if rig is not None else ())
@@ -352,7 +349,7 @@ def resume_campaign(store_path, *, armed: bool = False, confirm=None, prompt=Non
     if not hw.is_real:
         return _campaign.resume_campaign(p, armed=armed, progress=progress, out=out, max_experiments=max_experiments)
     check_rig_drivers(cfg, hw)  # before the arming prompt and before anything connects
-    with session_lock(p):  # before anything connects: one session per store
+    with store_session(p):  # before anything connects: one session per store (per robot in a fleet store)
         if armed:
             confirm_armed(cfg.rig, hw, confirm)
         backends = build_backends(cfg, armed=armed, confirmed=armed, prompt=prompt, out=out or _say_default)

@@ -549,7 +549,7 @@ def run_campaign(
     -------
     CampaignResult
     """
-    from stiffbayes.campaign.store import CampaignStore
+    from stiffbayes.campaign.store import open_campaign_store
     from stiffbayes.campaign.store_schema import StoreError
 
     config = as_campaign_config(config_or_rig)
@@ -559,7 +559,7 @@ def run_campaign(
     path = store_path if store_path is not None else config.store
     if path is None:
         raise ConfigurationError("run_campaign: no store path (argument 'store_path' or the config's 'store')")
-    with CampaignStore(path) as store, store.session():
+    with open_campaign_store(path) as store, store.session():  # a file, or a fleet store location
         if store.has_campaign():
             raise StoreError(f"{path}: the store already holds a campaign; resume it (stiffbayes campaign resume {path}) or choose another store")
         store.create_campaign(config.rig.robot_ref, dict(config.rig.sensors), config=_store_config(config), rig=config.rig.to_dict(),
@@ -588,13 +588,9 @@ def resume_campaign(store_path, *, backends: Backends | None = None, armed: bool
 
     ``max_experiments`` may raise the stored budget.
     """
-    from stiffbayes.campaign.store import CampaignStore
-    from stiffbayes.campaign.store_schema import StoreError
+    from stiffbayes.campaign.store import open_campaign_store
 
-    p = Path(store_path)
-    if not p.is_file():
-        raise StoreError(f"{p}: store file not found")
-    with CampaignStore(p, create=False) as store, store.session():
+    with open_campaign_store(store_path, create=False) as store, store.session():  # a file, or a fleet store location
         config = config_from_store(store)
         if max_experiments is not None:
             config = dataclasses.replace(config, settings=config.settings.replace(max_experiments=max_experiments))

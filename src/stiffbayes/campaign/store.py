@@ -55,6 +55,9 @@ WRENCH_SD_COLUMNS = tuple(f"sd_{c}" for c in WRENCH_COLUMNS)
 __all__ = [
     "WRENCH_SD_COLUMNS",
     "CampaignStore",
+    "StoreRecords",
+    "open_campaign_store",
+    "is_store_url",
     "ResumeState",
     "integrity_check",
 ]
@@ -89,40 +92,29 @@ class ResumeState:
     config: dict
 
 
-class CampaignStore(StoreConnection):
-    """A campaign's SQLite store (WAL, ``synchronous=FULL``, one transaction per write).
+class StoreRecords:
+    """The campaign's records, whatever database holds them: how values become rows and rows values.
 
-    Parameters
-    ----------
-    path : str or Path
-        The store file; created (with the schema) if it does not exist.
-    timeout : float
-        Seconds to wait for a lock held by another connection before failing with a
-        :class:`StoreError` naming the path.
-    create : bool
-        If False, a missing file is an error instead of being created.
-
-    Examples
-    --------
-    >>> store = CampaignStore("campaign.db")                      # doctest: +SKIP
-    >>> store.create_campaign("ur5", {"tracker": {...}}, config={}) # doctest: +SKIP
-    >>> i = store.add_experiment(q, load, wrench=w)                # doctest: +SKIP
-    >>> store.record_reading(i, "tracker", unloaded, loaded, sigma=2e-5)  # doctest: +SKIP
-    >>> store.mark_experiment(i, "measured")                       # doctest: +SKIP
+    Every record method builds its rows here and hands them to the connection layer
+    through two calls only: ``self._write(what, fn)`` runs ``fn(con)`` in one
+    transaction committed before it returns (``con.execute(sql, params)`` with ``?``
+    placeholders, returning a cursor with ``fetchone``/``fetchall``/``rowcount``/
+    ``lastrowid``) and ``self._read(sql, params)`` returns the rows of a query; plus
+    ``self._where`` (the store's name in messages) and ``self.path``. The SQLite layer is
+    :class:`~stiffbayes.campaign.store_db.StoreConnection` (:class:`CampaignStore`); the
+    fleet's PostgreSQL store (:mod:`stiffbayes.fleet.store_pg`) provides the same calls
+    over one campaign of a shared database, so both backends write the same rows.
     """
 
     def session(self):
         """:func:`session_lock` of this store (a context manager), for a run or a resume."""
         return session_lock(self.path)
 
-    def __enter__(self) -> "CampaignStore":
+    def __enter__(self):
         return self
 
     def __exit__(self, *exc) -> None:
         self.close()
-
-    def __repr__(self) -> str:
-        return f"CampaignStore({self._where!r})"
 
     # ------------------------------------------------------------------ campaign
     def create_campaign(self, robot, sensors, *, config: dict | None = None, rig: dict | None = None, n_joints: int | None = None) -> None:
@@ -425,8 +417,10 @@ class CampaignStore(StoreConnection):
             path = str(posterior)
 
         def fn(con):
+            # delete + insert in one transaction: INSERT OR REPLACE without its SQLite-only syntax
+            con.execute("DELETE FROM fit WHERE step = ? AND method = ?", (int(step), str(method)))
             con.execute(
-                "INSERT OR REPLACE INTO fit (step, method, summary, posterior, posterior_path, n_experiments, created, checks) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                "INSERT INTO fit (step, method, summary, posterior, posterior_path, n_experiments, created, checks) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
                 (int(step), str(method), sj, blob, path, n_experiments, _now(), None if checks is None else _dumps(checks)),
             )
 
@@ -537,6 +531,56 @@ class CampaignStore(StoreConnection):
     def integrity_check(self) -> list[str]:
         """``PRAGMA integrity_check`` of this store: ``["ok"]`` when sound."""
         return [r[0] for r in self._read("PRAGMA integrity_check", what="checking integrity")]
+
+
+class CampaignStore(StoreRecords, StoreConnection):
+    """A campaign's SQLite store (WAL, ``synchronous=FULL``, one transaction per write).
+
+    Parameters
+    ----------
+    path : str or Path
+        The store file; created (with the schema) if it does not exist.
+    timeout : float
+        Seconds to wait for a lock held by another connection before failing with a
+        :class:`StoreError` naming the path.
+    create : bool
+        If False, a missing file is an error instead of being created.
+
+    Examples
+    --------
+    >>> store = CampaignStore("campaign.db")                      # doctest: +SKIP
+    >>> store.create_campaign("ur5", {"tracker": {...}}, config={}) # doctest: +SKIP
+    >>> i = store.add_experiment(q, load, wrench=w)                # doctest: +SKIP
+    >>> store.record_reading(i, "tracker", unloaded, loaded, sigma=2e-5)  # doctest: +SKIP
+    >>> store.mark_experiment(i, "measured")                       # doctest: +SKIP
+    """
+
+    def __repr__(self) -> str:
+        return f"CampaignStore({self._where!r})"
+
+
+def is_store_url(location) -> bool:
+    """Whether ``location`` is a database URL (``postgresql://...``) rather than a store file."""
+    return isinstance(location, str) and "://" in location
+
+
+def open_campaign_store(location, *, create: bool = True):
+    """Open the store at ``location``: a path (a :class:`CampaignStore`, SQLite) or a
+    store location object (anything with ``open(create=...)`` and ``session()``, e.g. a
+    fleet store on PostgreSQL, :func:`stiffbayes.fleet.store_pg.locate`), which opens itself.
+
+    The campaign layer never imports a database driver: whoever names a database (the
+    CLI) turns its URL into a location object first; a bare URL here is a StoreError.
+    """
+    if hasattr(location, "open") and hasattr(location, "session"):
+        return location.open(create=create)
+    if is_store_url(location):
+        raise StoreError(f"{location.split('://')[0]}://...: a database URL; open it as a fleet store "
+                         "(stiffbayes.fleet.store_pg.locate) and pass that, or use the CLI's --store")
+    p = Path(location)
+    if not create and not p.is_file():
+        raise StoreError(f"{p}: store file not found")
+    return CampaignStore(p, create=create)
 
 
 def integrity_check(path) -> tuple[bool, list[str]]:

@@ -22,7 +22,7 @@ except ImportError:  # not POSIX: no session lock
 
 from stiffbayes.campaign.store_schema import StoreError
 
-__all__ = ["lock_path", "session_lock"]
+__all__ = ["lock_path", "session_lock", "store_session"]
 
 
 _SESSIONS: dict[str, int] = {}  # lock files this process holds -> nesting depth
@@ -81,3 +81,12 @@ def session_lock(store_path):
             fcntl.flock(fd, fcntl.LOCK_UN)
     finally:
         os.close(fd)
+
+
+def store_session(location):
+    """The session lock of a store location: :func:`session_lock` of a store file, or the
+    location's own ``session()`` (a fleet store on PostgreSQL locks its robot in the
+    database, :mod:`stiffbayes.fleet.locks`)."""
+    if hasattr(location, "session") and hasattr(location, "open"):
+        return location.session()
+    return session_lock(location)

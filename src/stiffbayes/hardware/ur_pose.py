@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 
-__all__ = ["ur_pose_to_matrix", "matrix_to_ur_pose", "movej_duration"]
+__all__ = ["ur_pose_to_matrix", "matrix_to_ur_pose", "movej_duration", "movej_time"]
 
 
 def ur_pose_to_matrix(pose) -> np.ndarray:
@@ -62,17 +62,25 @@ def matrix_to_ur_pose(t) -> np.ndarray:
     return np.concatenate([t[:3, 3], rv])
 
 
-def movej_duration(q_from, q_to, speed: float, acceleration: float) -> float:
-    """Time of UR's moveJ profile [s]: T = D/v + v/a if D >= v²/a, else 2·sqrt(D/a).
+def movej_time(q_from, q_to, speed, acceleration, xp=np):
+    """Time of UR's moveJ profile [s], batched: T = D/v + v/a if D >= v²/a, else 2·sqrt(D/a).
 
-    D = max_i |q_to,i - q_from,i| (the leading joint; the others are scaled to arrive
-    at the same time), v the joint speed [rad/s], a the joint acceleration [rad/s²].
+    D = max_i |q_to,i - q_from,i| over the last axis (the leading joint; the others are
+    scaled to arrive at the same time), v the joint speed [rad/s] > 0, a the joint
+    acceleration [rad/s²] > 0; q_from and q_to broadcast, shape (...). The one formula
+    of the profile (the fake controller's ``MoveJ`` is its reference); ``xp`` is the
+    array module (``jax.numpy`` to trace / vmap it).
     """
-    d = float(np.max(np.abs(np.asarray(q_to, dtype=np.float64) - np.asarray(q_from, dtype=np.float64))))
-    if d <= 0.0:
-        return 0.0
+    d = xp.max(xp.abs(xp.asarray(q_to) - xp.asarray(q_from)), axis=-1)
+    d_ramp = speed * speed / acceleration
+    cruise = d / speed + speed / acceleration
+    ramp = 2.0 * xp.sqrt(xp.maximum(d, 0.0) / acceleration)
+    return xp.where(d >= d_ramp, cruise, ramp)
+
+
+def movej_duration(q_from, q_to, speed: float, acceleration: float) -> float:
+    """Time of UR's moveJ profile [s] of one motion (:func:`movej_time`); inf if a cap is not positive."""
     if speed <= 0 or acceleration <= 0:
-        return math.inf
-    if d >= speed * speed / acceleration:
-        return d / speed + speed / acceleration
-    return 2.0 * math.sqrt(d / acceleration)
+        d = float(np.max(np.abs(np.asarray(q_to, dtype=np.float64) - np.asarray(q_from, dtype=np.float64))))
+        return 0.0 if d <= 0.0 else math.inf
+    return float(movej_time(np.asarray(q_from, dtype=np.float64), np.asarray(q_to, dtype=np.float64), float(speed), float(acceleration)))
