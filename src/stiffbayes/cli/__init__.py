@@ -32,7 +32,7 @@ def _root() -> None:
 
 
 # one module per area; each defines register(app)
-_AREAS = ["kinematics", "data", "design", "campaign", "fit", "cache"]
+_AREAS = ["kinematics", "data", "design", "campaign", "fit", "cache", "fleet"]
 
 for _area in _AREAS:
     importlib.import_module(f"{__name__}.{_area}").register(app)

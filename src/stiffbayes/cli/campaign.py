@@ -63,6 +63,17 @@ def _check_store(path: Path) -> None:
         check_store_drivers(path)
 
 
+def _store_location(store):
+    """A store file (Path) or, for a ``postgresql://`` URL, a fleet store location (:func:`stiffbayes.fleet.store_pg.locate`)."""
+    if store is None or not isinstance(store, str):
+        return store
+    if "://" in store:
+        from stiffbayes.fleet.store_pg import locate
+
+        return locate(store)
+    return Path(store)
+
+
 def _finish(result, prob: float) -> None:
     typer.echo(f"campaign {result.strategy}: {result.n_experiments} experiments, stopped: {result.stopped_reason}, "
                f"target ±{100 * result.target:g}% {'reached' if result.reached_target else 'NOT reached'} ({result.wall_s:.1f} s)")
@@ -75,7 +86,8 @@ def _finish(result, prob: float) -> None:
 @campaign_app.command("run")
 def run_cmd(
     config: Path = typer.Option(..., "--config", help="campaign TOML (rig, [campaign], [simulation], store) or a rig TOML"),
-    store: Optional[Path] = typer.Option(None, "--store", help="store file (default: the config's 'store')"),
+    store: Optional[str] = typer.Option(None, "--store", help="store file, or a fleet store URL postgresql://...?serial=SN "
+                                        "(default: the config's 'store')"),
     strategy: Optional[str] = typer.Option(None, "--strategy", help="adaptive | random | offline | thesis | oracle"),
     criterion: Optional[str] = typer.Option(None, "--criterion", help="A | D | worst | eig | task"),
     target: Optional[float] = typer.Option(None, "--target", help="relative half-width to reach (0.10 = ±10 %)"),
@@ -101,7 +113,7 @@ def run_cmd(
             cfg = dataclasses.replace(cfg, settings=cfg.settings.replace(**over))
         _dry_run(cfg, out=typer.echo)
         return
-    result = run_campaign(cfg, store, strategy=strategy, criterion=criterion, target=target, max_experiments=max_experiments, seed=seed,
+    result = run_campaign(cfg, _store_location(store if store is not None else cfg.store), strategy=strategy, criterion=criterion, target=target, max_experiments=max_experiments, seed=seed,
                           armed=armed, progress=progress, out=_echo_err, allow_drivers=tuple(allow_driver or ()))
     _finish(result, cfg.settings.prob)
     if report is not None:
@@ -112,7 +124,7 @@ def run_cmd(
 
 @campaign_app.command("resume")
 def resume_cmd(
-    store: Path = typer.Argument(..., help="the campaign store"),
+    store: str = typer.Argument(..., help="the campaign store (a file, or a fleet store URL postgresql://...?campaign=NAME)"),
     armed: bool = typer.Option(False, "--armed", help="allow a real robot to move (asks for confirmation)"),
     max_experiments: Optional[int] = typer.Option(None, "--max-experiments", help="raise the budget"),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="show the progress bar"),
@@ -125,9 +137,10 @@ def resume_cmd(
     from stiffbayes.campaign.hardware_session import resume_campaign
     from stiffbayes.campaign.store_schema import StoreError
 
-    if not store.is_file():
+    loc = _store_location(store)
+    if isinstance(loc, Path) and not loc.is_file():
         raise StoreError(f"{store}: store file not found")
-    result = resume_campaign(store, armed=armed, progress=progress, out=_echo_err, max_experiments=max_experiments,
+    result = resume_campaign(loc, armed=armed, progress=progress, out=_echo_err, max_experiments=max_experiments,
                              allow_drivers=tuple(allow_driver or ()), rig=rig)
     _finish(result, 0.95)
     if report is not None:
