@@ -118,7 +118,9 @@ def test_the_package_registers_its_drivers_as_entry_points():
     declared = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["entry-points"][drivers.GROUP]
     installed = drivers.list_drivers()
     assert {k: installed.get(k) for k in declared} == declared  # pyproject.toml is what is installed
-    assert declared == {"fake-ur-force-rig": RAW, "serial": "stiffbayes.hardware.serial_sensor:SerialSensor"}
+    own = {"fake-ur-force-rig": RAW, "serial": "stiffbayes.hardware.serial_sensor:SerialSensor",
+           "serial-box": "stiffbayes.hardware.serial_box:SerialBoxChannel"}
+    assert own.items() <= declared.items()  # and the instruments' drivers beside them
     from stiffbayes.hardware.serial_sensor import SerialSensor
     from stiffbayes.testing.fake_ur import PlantForceRig
 
@@ -135,7 +137,7 @@ def test_a_raw_spec_is_imported_only_when_allowed():
     assert "\n" not in msg
     assert drivers.resolve_driver("subprocess:run", "w", allow=("subprocess:run",)) is subprocess.run
     assert drivers.check_driver(RAW, "w", allow=(RAW,)) == "allowed"
-    with pytest.raises(ConfigurationError, match="driver 'no-such-rig' is not an installed driver .*fake-ur-force-rig, serial"):
+    with pytest.raises(ConfigurationError, match="driver 'no-such-rig' is not an installed driver .*fake-ur-force-rig, .*serial"):
         drivers.resolve_driver("no-such-rig", "w")
     with pytest.raises(ConfigurationError, match="cannot load driver 'stiffbayes.nope:X'"):
         drivers.resolve_driver("stiffbayes.nope:X", "w", allow=("stiffbayes.nope:X",))
