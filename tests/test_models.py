@@ -135,11 +135,42 @@ def test_compare_prefers_the_generating_model(hd_data, tmp_path, capsys):
     code, text, err = run(["fit", str(table), "--method", "laplace", "--samples", "1000", "--chains", "1", "--compare", "vjm,hd"],
                           capsys)
     assert code == 0 and "preferred model: hd" in text
-    # one model's fit: named in the JSON; the (vjm) model checks say why they are skipped
-    code, out, err = run(["fit", str(table), "--method", "laplace", "--samples", "200", "--chains", "1", "--model", "hd", "--json"],
+    # one model's fit: named in the JSON, checked against its own predictions: hd fits the hd
+    # data, vjm (the same table) does not
+    code, out, err = run(["fit", str(table), "--method", "laplace", "--samples", "2000", "--chains", "1", "--model", "hd", "--json"],
                          capsys)
     doc = json.loads(out)
-    assert code == 0 and doc["model"] == "hd" and doc["checks"] is None and "compared by LOO" in doc["checks_skipped"]
+    assert code == 0 and doc["model"] == "hd" and "checks_skipped" not in doc
+    assert doc["checks"]["misfit"] is False, doc["checks"]["reasons"]
+    code, out, err = run(["fit", str(table), "--method", "laplace", "--samples", "400", "--chains", "1", "--json"], capsys)
+    assert code == 0 and json.loads(out)["checks"]["misfit"] is True
+
+
+def test_predictive_moments_of_vjm_are_h_x_and_of_nuisance_models_their_own():
+    """The traced model's means (what the checks use for every model) against closed forms:
+    vjm's H x, and the 'loads' nuisance's per-experiment factor times H x."""
+    from stiffbayes.inference.idata import predictive_moments
+    from stiffbayes.inference.model import design_from_dataset
+    from stiffbayes.inference.models import attach_model
+    from stiffbayes.inference.potential import _Config
+    from stiffbayes.inference.priors import default_prior
+    from stiffbayes.kinematics.robots import load_robot
+
+    ds, k = _simulate([], n=4, seed=3)
+    prior = default_prior(load_robot("ur5"))
+    design = design_from_dataset(ds, prior)
+    rng = np.random.default_rng(0)
+    lk = np.log(k)[None] + 0.05 * rng.standard_normal((3, k.size))
+    rows = design.rows()
+    hx = np.exp(-lk) @ np.asarray(design.H)[rows].T
+    mu, sig = predictive_moments(design, prior, _Config(), {"log_k": lk})
+    np.testing.assert_allclose(mu, hx, rtol=1e-12)
+    np.testing.assert_allclose(sig, np.broadcast_to(np.asarray(design.sigma)[rows], mu.shape), rtol=1e-12)
+    d2 = attach_model(design, ds.arrays(), dict(ds.meta.sensors), nuisance=("loads",))
+    e = int(np.asarray(design.experiment).max()) + 1
+    lf = np.exp(0.03 * rng.standard_normal((3, e)))
+    mu2, _ = predictive_moments(d2, prior, _Config(nuisance=("loads",)), {"log_k": lk, "load_factor": lf})
+    np.testing.assert_allclose(mu2, hx * lf[:, np.asarray(design.experiment)[rows]], rtol=1e-10)
 
 
 def test_compare_on_ideal_data_does_not_prefer_a_richer_model():

@@ -36,9 +36,8 @@ virtual-joint model, is the default), ``--nuisance loads,drift,fixture`` (any mo
 vjm,hd,links`` fits each (``--method``, default nuts; laplace is fast) and prints the
 PSIS-LOO table (``arviz.compare``) and ``preferred model: NAME``; with ``--json``
 ``{"compare": [{"model", "rank", "elpd_loo", "p_loo", "elpd_diff", "se", "dse",
-"weight", "warning", "wall_s"}, ...], "preferred": NAME, "tie": bool}``. The model
-checks are those of vjm: for the other models ``checks`` is null and
-``checks_skipped`` says so.
+"weight", "warning", "wall_s"}, ...], "preferred": NAME, "tie": bool}``. Every model
+is checked against its own predictions (the fit's model traced at each draw).
 
 Bad input (a table that fails validation, a sidecar naming an unknown sensor, a prior
 with a negative width, an unknown option value) ends in one line on stderr, exit 2, and

@@ -309,8 +309,9 @@ def moment_loo_residuals(y, mu, sigma):
 
     from the draws' mean and variance of μ_i alone: no importance weights, so it holds
     where PSIS does not (Pareto k̂ > 0.7, e.g. the repeated draws of an importance-resampled
-    Laplace fit). The denominator is floored at 5 % of E σ² (a reading that alone
-    determines a parameter).
+    Laplace fit). The leverage is capped at ½ (the denominator floored at ½ E σ²): beyond
+    it the draws' variance of μ_i says more about a loosely sampled posterior (a few
+    hundred resampled Laplace draws of the hd curve) than about the reading.
     """
     mu = np.asarray(mu, np.float64)
     e_s2 = np.mean(np.broadcast_to(np.asarray(sigma, np.float64) ** 2, mu.shape), axis=0)
@@ -488,11 +489,10 @@ def _draw_arrays(design, samples, cfg, seed=0, prior=None):
     if "sigma" in flat and not np.all(known):
         slot = np.asarray(design.sigma_slot)[rows]
         sig[:, ~known] = flat["sigma"][:, slot[~known]]
-    if getattr(design, "load_noise", None) is not None:  # a measured load's error, integrated out (measured_loads)
-        v = np.einsum("mkn,sn->smk", np.asarray(design.load_noise, np.float64)[rows], np.exp(-flat["log_k"]))
-        if "load_scale" in flat:
-            v = v * flat["load_scale"][:, np.asarray(design.load_case)[rows]][:, :, None]
-        sig = np.sqrt(sig**2 + np.sum(v * v, axis=2))
+    if getattr(design, "load_noise", None) is not None:  # a measured load's error, integrated out
+        from stiffbayes.inference.measured_loads import marginal_sd_draws
+
+        sig = marginal_sd_draws(design, flat, sig)
     return mu, sig, c, flat
 
 

@@ -239,11 +239,7 @@ def fit_design(
     info["sigma_fixed"] = _fixed_sigmas(design)
     idata = _to_idata(design, prior, cfg, samples, stats, log_likelihood=log_likelihood)
     checked = None
-    if cfg.model_name != "vjm" or cfg.nuisance:
-        # the checks' predictive means are those of vjm (inference.checks); LOO of these
-        # models comes from the InferenceData's pointwise log-likelihood (compare_models)
-        info["checks_skipped"] = f"model checks are of the vjm model; model {cfg.model_name!r} is compared by LOO (fit --compare)"
-    elif checks is not False:
+    if checks is not False:  # every model: the checks trace its own predictive means (inference.checks)
         t1 = time.perf_counter()
         ctx = checks if isinstance(checks, dict) else {}
         checked = model_checks(design, samples, cfg, prior=prior, seed=seed, **ctx)

@@ -16,6 +16,7 @@ import arviz as az
 import jax
 import jax.numpy as jnp
 import numpy as np
+import numpyro
 from numpyro.infer.util import log_likelihood as _np_log_likelihood
 
 from stiffbayes.inference.model import Design
@@ -74,6 +75,52 @@ def _loglik_fn(key):
         return _np_log_likelihood(model, flat, design, prior, observations=design.value)["obs"]
 
     return f
+
+
+def _obs_moments(fn):
+    """(loc, scale) of the reading site's distribution, unwrapping masks and expansions."""
+    while not (hasattr(fn, "loc") and hasattr(fn, "scale")) and hasattr(fn, "base_dist"):
+        fn = fn.base_dist
+    if not (hasattr(fn, "loc") and hasattr(fn, "scale")) or jnp.ndim(fn.scale) > 1:
+        raise TypeError(f"the reading site's distribution {type(fn).__name__} has no per-reading loc and scale")
+    return fn.loc, fn.scale
+
+
+@functools.lru_cache(maxsize=None)
+def _moments_fn(key):
+    model = _bound_model(key)
+
+    @jax.jit
+    def f(design, prior, flat):
+        def one(draw):
+            tr = numpyro.handlers.trace(numpyro.handlers.substitute(numpyro.handlers.seed(model, 0), data=draw)).get_trace(
+                design, prior, observations=design.value)
+            loc, scale = _obs_moments(tr["obs"]["fn"])
+            m = design.value.shape[0]
+            return jnp.broadcast_to(loc, (m,)), jnp.broadcast_to(scale, (m,))
+
+        return jax.vmap(one)(flat)
+
+    return f
+
+
+def predictive_moments(design, prior, cfg, flat):
+    r"""Mean and sd of every real reading under each draw, of the fit's own model.
+
+    The reading site of the model (any of :mod:`stiffbayes.inference.models`, with its
+    nuisance terms) is traced with the draw's latent values substituted, and its
+    distribution's location μ_s and scale σ_s are read: the noise-free readings and
+    their sd that the checks compare the data with. ``flat``: dict site -> (S, ...)
+    draws (``log_k``, ``sigma``, ``load_scale`` and the models' sites).
+
+    Returns (mu (S, m), sigma (S, m)) over ``design.rows()``; raises TypeError when the
+    model's reading distribution is not per-reading (a block covariance).
+    """
+    rows = design.rows()
+    fn = _moments_fn(cfg.key())
+    data = {k: jnp.asarray(v) for k, v in flat.items() if k in _LATENT}
+    mu, sig = fn(design, prior, data)
+    return np.asarray(mu)[:, rows], np.asarray(sig)[:, rows]
 
 
 _LL_CHUNK = 1024
