@@ -36,6 +36,9 @@ A :class:`Rig` is an immutable description, read from a TOML file by
     [hardware]                             # optional, kept as a dict for the backends
     robot = "sim"                          # "sim" | "ur"; host, sensor port ... as they need
 
+    [cost]                                 # optional: the rig's times (stiffbayes.design.cost)
+    load_change_s = 60.0                   # settle_s, dwell_s, unloaded_s, overhead_s; [cost.load_change]
+
 Every error names the file and the table/key (:class:`~stiffbayes.errors.ConfigurationError`).
 A load heavier than the robot's payload rating is refused here already.
 """
@@ -60,7 +63,7 @@ __all__ = ["Rig", "Task", "load_rig", "rig_from_dict", "HARDWARE_ROBOTS"]
 
 #: values of ``[hardware] robot``
 HARDWARE_ROBOTS = ("sim", "ur")
-_TOP_KEYS = {"name", "description", "robot", "tool_length", "sensors", "loads", "safety", "task", "hardware"}
+_TOP_KEYS = {"name", "description", "robot", "tool_length", "sensors", "loads", "safety", "task", "hardware", "cost"}
 _TASK_KEYS = {"q", "q_deg", "wrench", "load", "label"}
 
 
@@ -98,6 +101,8 @@ class Rig:
     task : Task or None
     hardware : dict, the ``[hardware]`` table as written (default ``{"robot": "sim"}``)
     name, description, source : descriptive strings (source: the file)
+    cost : the cost model (``stiffbayes.design.cost.CostModel``, the ``[cost]`` table;
+        default: its defaults at the envelope's speed and acceleration caps)
     """
 
     robot: Robot
@@ -111,8 +116,13 @@ class Rig:
     name: str = "rig"
     description: str = ""
     source: str = ""
+    cost: object = None
 
     def __post_init__(self):
+        if self.cost is None:
+            from stiffbayes.design.cost import cost_from_dict
+
+            object.__setattr__(self, "cost", cost_from_dict({}, load_names=self.load_names, speed=self.envelope.speed_cap, acc=self.envelope.acc_cap))
         if len(self.loads) != len(self.load_names):
             raise ConfigurationError("Rig: 'loads' and 'load_names' differ in length")
         if not self.loads:
@@ -142,6 +152,7 @@ class Rig:
             "loads": {k: load_to_dict(l) for k, l in zip(self.load_names, self.loads)},
             "safety": {f: (list(getattr(self.envelope, f)) if f.startswith("box") else getattr(self.envelope, f)) for f in _ENVELOPE_FIELDS},
             "hardware": dict(self.hardware),
+            "cost": self.cost.to_dict(),
         }
         if self.task is not None:
             out["task"] = {"q": [float(v) for v in self.task.q], "wrench": [float(v) for v in self.task.wrench], "label": self.task.label}
@@ -270,7 +281,12 @@ def rig_from_dict(doc: dict, *, where: str = "rig", base_dir=None) -> Rig:
     hw_robot = hardware.get("robot", "sim")
     if hw_robot not in HARDWARE_ROBOTS:
         raise ConfigurationError(f"{where} [hardware]: key 'robot' must be one of {HARDWARE_ROBOTS}, got {hw_robot!r}")
+    from stiffbayes.design.cost import cost_from_dict
+
+    cost = cost_from_dict(_table(doc, "cost", where, required=False), load_names=names, speed=envelope.speed_cap, acc=envelope.acc_cap,
+                          where=f"{where} [cost]")
     return Rig(
+        cost=cost,
         robot=robot,
         robot_ref=ref,
         sensors=sensors,
