@@ -58,7 +58,7 @@ def test_ur_wrist_ft_zeroes_unloaded_then_averages_fresh_packages(fake, robot):
     se = np.array([SF] * 3 + [SM] * 3) / np.sqrt(50)
     assert np.all(np.abs(w - TRUE_WRENCH) < 5 * se), (w, TRUE_WRENCH)
     assert np.any(np.abs(w - TRUE_WRENCH) > 0.05 * se)  # noisy: a mean of noisy packages, not the truth itself
-    np.testing.assert_array_equal(sd, [3.5, 3.5, 3.5, 0.2, 0.2, 0.2])  # the stated precision
+    np.testing.assert_allclose(sd, np.sqrt(np.array([SF] * 3 + [SM] * 3) ** 2 + se**2), rtol=0.05)  # precision + sem
 
 
 def test_ur_wrist_ft_refuses_a_stalled_stream_and_bad_keys(fake, robot):
@@ -81,3 +81,167 @@ def test_ur_wrist_ft_refuses_a_stalled_stream_and_bad_keys(fake, robot):
     finally:
         fake.resume_stream()
         fake.reset()
+
+
+# ============================================================== modbus-loadcell
+class ModbusServer:
+    """pymodbus's own TCP server on 127.0.0.x, in a thread: one device (id 3) whose registers an
+    ``action`` (pymodbus's SimDevice hook) fills on every request from ``holding`` / ``input``."""
+
+    def __init__(self, host="127.0.0.7", port=15020, scale=0.01):
+        import asyncio
+        import socket
+        import threading
+        import time
+
+        from pymodbus.server import ModbusTcpServer
+        from pymodbus.simulator import DataType, SimData, SimDevice
+
+        self.host, self.port, self.scale = host, port, scale
+        self.holding: dict[int, int] = {}
+        self.input: dict[int, int] = {}
+        self.n_requests = 0
+
+        async def action(function_code, start_address, address, count, current_registers, set_values):
+            self.n_requests += 1
+            regs = {3: self.holding, 4: self.input}.get(function_code, {})
+            for a, v in regs.items():
+                if 0 <= a - start_address < len(current_registers):
+                    current_registers[a - start_address] = v
+            return None
+
+        device = SimDevice(id=3, simdata=[SimData(0, count=64, values=0, datatype=DataType.REGISTERS)], action=action)
+        self.loop = asyncio.new_event_loop()
+
+        async def main():
+            self.server = ModbusTcpServer(device, address=(host, port))  # built on its loop
+            await self.server.serve_forever()
+
+        self.thread = threading.Thread(target=lambda: self.loop.run_until_complete(main()), daemon=True)
+        self.thread.start()
+        end = time.monotonic() + 5
+        while time.monotonic() < end:
+            try:
+                socket.create_connection((host, port), timeout=0.2).close()
+                break
+            except OSError:
+                time.sleep(0.05)
+
+    def set(self, newtons: float, register: int = 4, *, table="holding", word_order="big"):
+        """The amplifier's value: int32 counts of ``scale`` N in two registers."""
+        raw = int(round(newtons / self.scale)) & 0xFFFFFFFF
+        hi, lo = raw >> 16, raw & 0xFFFF
+        regs = getattr(self, table)
+        regs[register], regs[register + 1] = (hi, lo) if word_order == "big" else (lo, hi)
+
+    def stop(self):
+        import asyncio
+
+        asyncio.run_coroutine_threadsafe(self.server.shutdown(), self.loop).result(5)
+        self.thread.join(5)
+
+
+def _modbus_table(srv, **kw):
+    t = {"transport": "tcp", "host": srv.host, "port": srv.port, "unit_id": 3, "register": 4, "data_type": "int32",
+         "scale": srv.scale, "force_sd": 0.2, "n_samples": 4, "timeout_s": 0.5}
+    t.update(kw)
+    return t
+
+
+def test_modbus_loadcell_against_pymodbus_server_gives_the_pull_on_its_nominal_line():
+    from stiffbayes.hardware.modbus_cell import ModbusLoadCell
+    from stiffbayes.mechanics.loads import ForcePull, wrench_base
+    import stiffbayes
+
+    ur5 = stiffbayes.load_robot("ur5")
+    q = np.array([0.1, -1.4, 1.5, -1.6, -1.5, 0.2])
+    pull = ForcePull(40.0, np.array([0.6, 0.0, -0.8]), np.array([0.5, 0.0, 0.0]))
+    w0 = np.asarray(wrench_base(ur5, pull, q))
+    srv = ModbusServer()
+    try:
+        cell = ModbusLoadCell.from_config(_modbus_table(srv), where="rig [hardware.force_meter]")
+        srv.set(1.25)  # the cable's pretension, tared away
+        cell.zero()
+        srv.set(1.25 + 38.4)  # 4 % lost over the pulley
+        w, sd = cell.read(nominal_wrench=w0)
+        np.testing.assert_allclose(w, w0 * 38.4 / 40.0, rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(sd, np.abs(w0) * 0.2 / 40.0, rtol=1e-9)
+        # little word order and an input register read the same physical value
+        srv.set(38.4, table="input", word_order="little")  # the same physical value, low word first
+        cell2 = ModbusLoadCell.from_config(_modbus_table(srv, register_type="input", word_order="little"), where="w")
+        cell2._zero = 0.0
+        np.testing.assert_allclose(cell2.read(nominal_wrench=w0)[0], w0 * 38.4 / 40.0, rtol=1e-9)
+        cell2.close()
+        with pytest.raises(HardwareError, match="refused reading holding register 4 of unit 9"):
+            _read_zeroed(_modbus_table(srv, unit_id=9), w0)
+    finally:
+        srv.stop()
+    # the server is gone: one line naming it, nothing returned
+    with pytest.raises(HardwareError) as info:
+        cell.read(nominal_wrench=w0)
+    assert "\n" not in str(info.value) and f"{srv.host}:{srv.port}" in str(info.value)
+    cell.close()
+    with pytest.raises(HardwareError, match="cannot connect to the Modbus load-cell amplifier"):
+        ModbusLoadCell.from_config(_modbus_table(srv), where="w")
+    with pytest.raises(ConfigurationError, match="missing key 'force_sd'"):
+        ModbusLoadCell.from_config({"host": "127.0.0.7"}, where="w", open=False)
+    with pytest.raises(ConfigurationError, match="key 'data_type'"):
+        ModbusLoadCell.from_config({"host": "127.0.0.7", "force_sd": 1.0, "data_type": "int8"}, where="w", open=False)
+
+
+def _read_zeroed(table, w0):
+    from stiffbayes.hardware.modbus_cell import ModbusLoadCell
+
+    cell = ModbusLoadCell.from_config(table, where="w")
+    try:
+        cell.zero()
+        return cell.read(nominal_wrench=w0)
+    finally:
+        cell.close()
+
+
+# ============================================================== ati-netft
+def _netft_table(box, **kw):
+    t = {"host": box.host, "port": box.port, "n_samples": 40, "timeout_s": 0.3, "force_sd": 0.1, "moment_sd": 0.005}
+    t.update(kw)
+    return t
+
+
+def test_netft_rdt_client_rotates_and_transports_the_sensor_wrench():
+    from stiffbayes.hardware.netft import NetFT
+    from stiffbayes.kinematics.transforms import rot_z
+
+    r = np.asarray(rot_z(np.pi / 2))  # the sensor's axes in the base frame
+    off = [0.0, 0.0, 0.12]  # the TCP 12 cm along the sensor's z
+    ws = np.array([2.0, -1.0, -20.0, 0.3, 0.1, -0.05])
+    with FakeNetFTBox(sigma_force=0.05, sigma_moment=0.002, seed=2) as box:
+        meter = NetFT.from_config(_netft_table(box, rotation=r.tolist(), tcp_offset=off), where="rig [hardware.force_meter]")
+        box.set([0.4, 0.1, -1.0, 0.01, 0.0, 0.0])  # the unloaded reading (tare)
+        meter.zero()
+        box.set(np.array([0.4, 0.1, -1.0, 0.01, 0.0, 0.0]) + ws)
+        w, sd = meter.read()
+        expect = np.concatenate([r @ ws[:3], r @ (ws[3:] - np.cross(off, ws[:3]))])
+        se = np.array([0.05] * 3 + [0.002 + 0.12 * 0.05] * 3) * np.sqrt(2.0 / 40)
+        assert np.all(np.abs(w - expect) < 5 * se + 1e-6), (w, expect)
+        assert np.all(sd[:3] >= 0.1) and np.all(sd[3:] >= 0.005) and np.all(sd < [0.2] * 3 + [0.05] * 3)
+        assert box.n_requests >= 2  # a start request per reading (the stop may still be in flight)
+        # faults: one line each, naming the box
+        for mode, message in (("silence", "then nothing for"), ("garbage", "malformed RDT record"),
+                              ("status", "reports status 0x8001"), ("replay", "went back")):
+            box.fault(mode)
+            with pytest.raises(HardwareError, match=message) as info:
+                meter.read()
+            assert "\n" not in str(info.value) and box.host in str(info.value)
+            box.fault("normal")
+        meter.close()
+    with pytest.raises(ConfigurationError, match="key 'rotation' must be a 3x3 rotation"):
+        NetFT.from_config({"host": "127.0.0.9", "force_sd": 1, "moment_sd": 1, "rotation": [[1, 0, 0], [0, 2, 0], [0, 0, 1]]},
+                          where="w", open=False)
+    with pytest.raises(ConfigurationError, match="frame = 'tool' needs the robot"):
+        NetFT.from_config({"host": "127.0.0.9", "force_sd": 1, "moment_sd": 1, "frame": "tool"}, where="w")
+
+
+def FakeNetFTBox(**kw):
+    from stiffbayes.testing.fake_netft import FakeNetFT
+
+    return FakeNetFT("127.0.0.9", 49152, **kw)

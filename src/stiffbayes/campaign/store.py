@@ -455,7 +455,7 @@ class StoreRecords:
         An experiment whose load a force meter measured (``measured_wrench``, store
         schema 3) has the *measured* wrench in ``fx_N .. mz_Nm``; when any experiment has
         one the table also has ``sd_fx_N .. sd_mz_Nm`` (:data:`WRENCH_SD_COLUMNS`: the
-        measurement's sd, NaN for an experiment taken at its nominal load).
+        measurement's sd, 0 for an experiment taken at its nominal load: exactly known).
         """
         camp = self.campaign()
         n = camp["n_joints"]
@@ -495,8 +495,8 @@ class StoreRecords:
         frame = frame.astype({"experiment": "int64", "component": "int64", "value": "float64", "sigma": "float64", **{c: "float64" for c in cols[1 : 1 + n + 6]}})
         frame["sensor"] = frame["sensor"].astype(object)
         if exp_sd:
-            nan6 = np.full(6, np.nan)
-            sd = np.stack([exp_sd.get(int(e), nan6) for e in frame["experiment"]]) if len(frame) else np.zeros((0, 6))
+            exact = np.zeros(6)  # a load taken at its nominal wrench: exactly known (sd 0, data.table)
+            sd = np.stack([exp_sd.get(int(e), exact) for e in frame["experiment"]]) if len(frame) else np.zeros((0, 6))
             for j, c in enumerate(WRENCH_SD_COLUMNS):
                 frame[c] = sd[:, j].astype(np.float64)
         if ((camp["config"] or {}).get("campaign") or {}).get("bracket"):

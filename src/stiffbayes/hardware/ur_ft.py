@@ -16,11 +16,13 @@ a mass m hung at the TCP reads (0, 0, −m g) — the convention of
 :func:`stiffbayes.mechanics.loads.wrench_base`, so no sign is changed here. After
 ``zeroFtSensor`` the reading is relative to the wrench at the zero (the unloaded arm).
 
-Standard deviation: each component's sd is the sensor's stated *precision* (UR5e:
-3.5 N and 0.2 N m; UR10e/UR16e: 5.0 N and 0.2 N m; UR3e: 2.0 N and 0.1 N m), keys
-``force_sd`` / ``moment_sd``. Averaging n packages shrinks the white part of the
-noise but not the sensor's drift and hysteresis between the zero and the reading,
-which the precision covers: the sd is kept, not divided by √n.
+Standard deviation: each component's sd is sqrt(σ² + s²/n), σ the keys ``force_sd`` /
+``moment_sd`` (default the sensor's stated *precision*, UR5e: 3.5 N and 0.2 N m;
+UR10e/UR16e: 5.0 N and 0.2 N m; UR3e: 2.0 N and 0.1 N m) and s the n packages' sample
+sd. Averaging n packages shrinks the white part of the noise (s²/n) but not the
+sensor's drift and hysteresis between the zero and the reading, which σ covers: σ is
+not divided by √n (a lab that characterised its sensor's drift over the seconds
+between zero and reading may state a smaller σ).
 
 ``[hardware.force_meter]`` keys: ``driver = "ur-wrist-ft"``, ``n_samples`` (25),
 ``force_sd`` [N] (3.5), ``moment_sd`` [N m] (0.2), ``timeout_s`` (2.0: the n
@@ -117,7 +119,9 @@ class URWristFT:
             else:
                 time.sleep(0.002)
         self.n_reads += 1
-        return np.mean(samples, axis=0), self.sd.copy()
+        x = np.asarray(samples)
+        sem2 = x.var(axis=0, ddof=1) / len(x) if len(x) > 1 else np.zeros(6)
+        return x.mean(axis=0), np.sqrt(self.sd**2 + sem2)
 
     def close(self) -> None:
         """Nothing of its own to release (the robot link is the campaign's)."""

@@ -203,9 +203,10 @@ class FakeURController:
     def resume_script(self):
         return self.fault("resume_script")
 
-    def arm(self, fault: str, after_s: float = 0.0, **params):
-        """Fire ``fault`` ``after_s`` seconds after the next motion starts."""
-        return self.request("arm", fault=fault, after_s=after_s, **params)
+    def arm(self, fault: str, after_s: float = 0.0, on: str = "motion", **params):
+        """Fire ``fault`` ``after_s`` seconds after the next motion starts (``on="motion"``) or
+        after the next ``zeroFtSensor`` (``on="zeroFtSensor"``: while a measured load is read)."""
+        return self.request("arm", fault=fault, after_s=after_s, on=on, **params)
 
     def disarm(self):
         return self.request("disarm")

@@ -124,7 +124,7 @@ class Controller:
         self.log.write("motion", event="start", name=name, mode=kind, q_from=self.q.tolist(),
                        q_to=motion.final.tolist(), duration=motion.T, controller_time=self.now)
         for f in self.armed:
-            if f.get("start") is None:
+            if f.get("start") is None and f.get("on", "motion") == "motion":
                 f["start"] = self.now
         if motion.done(self.now):
             self._end_motion()
@@ -180,6 +180,9 @@ class Controller:
 
     def zero_ft(self):
         self.ft_offset = self.raw_wrench.copy()
+        for f in self.armed:  # faults armed to fire after the next zeroFtSensor (a measured load's zero)
+            if f.get("start") is None and f.get("on") == "zeroFtSensor":
+                f["start"] = self.now
 
     # ----------------------------------------------------------- programs
     def start_program(self, name, reg_offset, meta):
@@ -302,7 +305,7 @@ class Controller:
         due = [f for f in self.armed if f.get("start") is not None and self.now >= f["start"] + f["after_s"]]
         for f in due:
             self.armed.remove(f)
-            params = {k: v for k, v in f.items() if k not in ("start", "after_s", "fault")}
+            params = {k: v for k, v in f.items() if k not in ("start", "after_s", "fault", "on")}
             self.inject(f["fault"], **params)
 
     def inject(self, fault, **params):
