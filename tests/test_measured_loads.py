@@ -76,3 +76,175 @@ def test_load_errors_per_application_and_per_case(ur5):
     assert ideal.truth["load_factors"] == []
     with pytest.raises(ConfigurationError, match="pull_loss"):
         SimulatedRobot(ur5, k, effects={"pull_loss": 0.9})
+
+
+# ------------------------------------------------------------------ the table
+from stiffbayes.data.table import make_dataset, read_table, write_table  # noqa: E402
+from stiffbayes.errors import DataError  # noqa: E402
+from stiffbayes.mechanics.sensors import DialGauge, PointTracker  # noqa: E402
+
+SD = np.array([3.5, 3.5, 3.5, 0.2, 0.2, 0.2])
+
+
+def _dataset(robot, e=5, seed=0, wrench_sd=True, sd=SD):
+    rng = np.random.default_rng(seed)
+    q = Q + 0.3 * rng.standard_normal((e, 6))
+    w = np.hstack([rng.normal(0, 80, (e, 3)), rng.normal(0, 5, (e, 3))])
+    sensors = {"pt": PointTracker([0, 0, 0.1], 2e-5), "dial": DialGauge([0, 0, 1.0], [0, 0.05, 0.0], 5e-6)}
+    vals = {"pt": rng.normal(0, 1e-4, (e, 3)), "dial": rng.normal(0, 1e-4, (e, 1))}
+    wsd = None
+    if wrench_sd:
+        wsd = np.tile(sd, (e, 1))
+        wsd[1] = 0.0  # a nominal load beside measured ones
+    return make_dataset(robot, sensors, q, w, vals, wrench_sd=wsd)
+
+
+@pytest.mark.parametrize("suffix", [".csv", ".parquet"])
+def test_wrench_sd_columns_round_trip(ur5, tmp_path, suffix):
+    ds = _dataset(ur5)
+    path, _ = write_table(ds, tmp_path / f"t{suffix}")
+    back = read_table(path)
+    assert back.frame.columns[-6:].tolist() == ["sd_fx_N", "sd_fy_N", "sd_fz_N", "sd_mx_Nm", "sd_my_Nm", "sd_mz_Nm"]
+    np.testing.assert_array_equal(back.wrench_sd, ds.wrench_sd)
+    np.testing.assert_array_equal(back.arrays().wrench_sd, ds.wrench_sd)
+    assert back.wrench_sd[1].tolist() == [0.0] * 6 and back.wrench_sd[0].tolist() == SD.tolist()
+    plain = _dataset(ur5, wrench_sd=False)
+    assert plain.wrench_sd is None and plain.arrays().wrench_sd is None
+    assert not any(c.startswith("sd_") for c in plain.frame.columns)
+
+
+def test_wrench_sd_validation_names_file_row_and_column(ur5, tmp_path):
+    ds = _dataset(ur5)
+    path, _ = write_table(ds, tmp_path / "t.csv")
+    text = path.read_text().splitlines()
+    header = text[0].split(",")
+
+    def broken(edit, name):
+        p = tmp_path / f"{name}.csv"
+        lines = [line.split(",") for line in text]
+        edit(lines)
+        p.write_text("\n".join(",".join(r) for r in lines) + "\n")
+        (tmp_path / f"{name}.toml").write_text((tmp_path / "t.toml").read_text())
+        return p
+
+    col = header.index("sd_fz_N")
+    p = broken(lambda rows: [r.pop(col) for r in rows], "five")
+    with pytest.raises(DataError, match=r"five.csv, row 1 \(header\), column 'sd_fz_N': missing column .*all six"):
+        read_table(p)
+    col = header.index("sd_mx_Nm")
+    p = broken(lambda rows: rows[3].__setitem__(col, "-0.1"), "negative")
+    with pytest.raises(DataError, match=r"negative.csv, row 4 \(header is row 1\), column 'sd_mx_Nm': a wrench sd must be >= 0"):
+        read_table(p)
+    p = broken(lambda rows: rows[2].__setitem__(col, "0.3"), "varies")
+    with pytest.raises(DataError, match=r"varies.csv, row 3 .*column 'sd_mx_Nm': experiment 0 has .*wrench sd"):
+        read_table(p)
+    p = broken(lambda rows: rows[2].__setitem__(col, ""), "empty")
+    with pytest.raises(DataError, match=r"empty.csv, row 3 .*column 'sd_mx_Nm': empty cell"):
+        read_table(p)
+    with pytest.raises(ConfigurationError, match="wrench_sd"):
+        make_dataset(ur5, {"pt": PointTracker([0, 0, 0.1], 2e-5)}, Q[None], np.zeros((1, 6)), {"pt": np.zeros((1, 3))},
+                     wrench_sd=np.zeros((2, 6)))
+
+
+# ------------------------------------------------------ the likelihood and its oracles
+def _loglik(design, prior, log_k):
+    import jax.numpy as jnp
+    from numpyro.infer.util import log_density
+
+    from stiffbayes.inference.model import stiffness_model
+
+    ld, tr = log_density(stiffness_model, (design, prior), {"observations": design.value}, {"log_k": jnp.asarray(log_k)})
+    return float(ld) - float(tr["log_k"]["fn"].log_prob(tr["log_k"]["value"]))
+
+
+def _dense_oracle(robot, ds, log_k):
+    """(mean, Σ) of the table's readings built from the robot's Jacobians directly:
+    y_e = S_e K⁻¹ J_eᵀ w_e, Σ = R + A_e D_e A_eᵀ within an experiment."""
+    from stiffbayes.kinematics.chain import jacobian_base
+    from stiffbayes.mechanics.sensors import sensor_jacobian
+
+    arr = ds.arrays()
+    x = np.exp(-np.asarray(log_k))
+    sensors = ds.meta.sensors
+    a = np.array([np.asarray(sensor_jacobian(robot, sensors[arr.sensor_names[s]], arr.q[e]))[c] @ np.diag(x)
+                  @ np.asarray(jacobian_base(robot, arr.q[e])).T
+                  for e, s, c in zip(arr.experiment, arr.sensor, arr.component)])
+    ex = arr.experiment
+    mean = np.einsum("ik,ik->i", a, arr.wrench[ex])
+    sig = np.array([sensors[arr.sensor_names[s]].sigma for s in arr.sensor])
+    d2 = arr.wrench_sd[ex] ** 2 if arr.wrench_sd is not None else np.zeros((ex.size, 6))
+    cov = np.diag(sig**2) + (ex[:, None] == ex[None, :]) * ((a * d2) @ a.T)
+    return arr.value, mean, cov
+
+
+def test_marginal_likelihood_is_the_dense_gaussian(ur5):
+    from scipy import stats
+
+    from stiffbayes.inference.measured_loads import dense_covariance
+    from stiffbayes.inference.model import design_from_dataset
+    from stiffbayes.inference.priors import prior_from_meta
+
+    ds = _dataset(ur5)
+    prior = prior_from_meta(ds.meta)
+    design = design_from_dataset(ds, prior)
+    assert design.load_noise is not None and design.load_noise.shape == (design.n_padded, 6, 6)
+    rng = np.random.default_rng(4)
+    for _ in range(3):
+        log_k = np.log(np.asarray(ur5.nominal_stiffness)) + 0.3 * rng.standard_normal(6)
+        y, mean, cov = _dense_oracle(ur5, ds, log_k)
+        oracle = stats.multivariate_normal(mean, cov).logpdf(y)
+        assert abs(_loglik(design, prior, log_k) - oracle) < 1e-8 * abs(oracle)
+        sig = np.where(np.asarray(design.mask), np.asarray(design.sigma), 1.0)
+        np.testing.assert_allclose(dense_covariance(design, log_k, sig), cov, rtol=1e-10, atol=1e-30)
+        # the load error correlates readings of one experiment, across sensors
+        assert abs(cov[0, 3]) > 1e-3 * np.sqrt(cov[0, 0] * cov[3, 3])
+
+
+def test_without_wrench_sd_it_is_todays_model_exactly(ur5):
+    from stiffbayes.inference.model import design_from_dataset
+    from stiffbayes.inference.priors import prior_from_meta
+
+    plain = _dataset(ur5, wrench_sd=False)
+    zero = _dataset(ur5, sd=np.zeros(6))  # every sd 0: the loads are exactly known
+    prior = prior_from_meta(plain.meta)
+    dp, dz = design_from_dataset(plain, prior), design_from_dataset(zero, prior)
+    assert dp.load_noise is None and dz.load_noise is None
+    log_k = np.log(np.asarray(ur5.nominal_stiffness)) + 0.1
+    assert _loglik(dp, prior, log_k) == _loglik(dz, prior, log_k)
+    # and the oracle with D = 0 is the independent Gaussian
+    from scipy import stats
+
+    y, mean, cov = _dense_oracle(ur5, plain, log_k)
+    assert abs(_loglik(dp, prior, log_k) - stats.multivariate_normal(mean, cov).logpdf(y)) < 1e-8 * abs(_loglik(dp, prior, log_k))
+
+
+def test_monte_carlo_of_the_load_error_gives_the_covariance(ur5):
+    # draw the true wrench around the measured one and push it through the elastostatics
+    # and sensor models (deflection_linear, predict_linear): the readings' covariance is Σ
+    from stiffbayes.mechanics.elastostatics import deflection_linear
+    from stiffbayes.mechanics.sensors import predict_linear
+
+    ds = _dataset(ur5, e=2)
+    arr = ds.arrays()
+    log_k = np.log(np.asarray(ur5.nominal_stiffness))
+    _, mean, cov = _dense_oracle(ur5, ds, log_k)
+    rng = np.random.default_rng(9)
+    n = 20000
+    k = np.exp(log_k)
+    ys = np.zeros((n, arr.value.size))
+    sensors = ds.meta.sensors
+    for e in range(2):
+        w = arr.wrench[e] + rng.standard_normal((n, 6)) * arr.wrench_sd[e]
+        dq = np.asarray(deflection_linear(ur5, np.broadcast_to(arr.q[e], (n, 6)), w, k))
+        for si, nm in enumerate(arr.sensor_names):
+            pred = np.asarray(predict_linear(ur5, sensors[nm], np.broadcast_to(arr.q[e], (n, 6)), dq))
+            sel = np.flatnonzero((arr.experiment == e) & (arr.sensor == si))
+            ys[:, sel] = pred[:, arr.component[sel]]
+    load_part = cov - np.diag([sensors[arr.sensor_names[s]].sigma ** 2 for s in arr.sensor])
+    emp = np.cov(ys.T)
+    np.testing.assert_allclose(ys.mean(0), mean, atol=4 * np.sqrt(np.diag(load_part).max() / n))
+    # every entry within 5 Monte-Carlo standard errors (se of a covariance: sqrt((s_ii s_jj + s_ij^2) / n))
+    d = np.diag(load_part)
+    se = np.sqrt((np.outer(d, d) + load_part**2) / n)
+    assert np.all(np.abs(emp - load_part) <= 5 * se + 1e-30)
+    assert np.all(d[arr.experiment == 0] > 0) and np.all(d[arr.experiment == 1] == 0)  # experiment 1's load is nominal

@@ -65,12 +65,16 @@ class SimulatedForceMeter:
         self._bias = self._rng.normal(0.0, 1.0, 6) * scale
         self._zero = np.zeros(6)
         self._closed = False
+        self._cache = None
         self.n_reads = 0
 
     def _true(self) -> np.ndarray:
         if self._closed:
             raise HardwareError("simulated force meter: read after close()")
-        return np.asarray(self.robot.tcp_wrench(), dtype=np.float64).reshape(6)
+        version = getattr(self.robot, "_version", None)  # the simulator's state counter: one wrench per state
+        if version is None or self._cache is None or self._cache[0] != version:
+            self._cache = (version, np.asarray(self.robot.tcp_wrench(), dtype=np.float64).reshape(6))
+        return self._cache[1].copy()
 
     def zero(self) -> None:
         """Tare: the next readings are relative to the wrench on the sensor now (the bias,

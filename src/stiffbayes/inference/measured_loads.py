@@ -60,7 +60,8 @@ import numpy as np
 from stiffbayes._buckets import MIN_BUCKET, bucket
 from stiffbayes.errors import DataError
 
-__all__ = ["load_noise_rows", "row_vectors", "marginal_variance", "correlation_logdensity", "joint_logdensity"]
+__all__ = ["load_noise_rows", "row_vectors", "marginal_variance", "correlation_logdensity", "joint_logdensity",
+           "marginal_sd_draws", "dense_covariance"]
 
 
 @functools.lru_cache(maxsize=None)
@@ -159,6 +160,16 @@ def correlation_logdensity(design, y, mean, sigma, log_k, load_scale=None):
     r = jnp.where(design.mask, y - mean, 0.0)
     rows = -0.5 * jnp.where(design.mask, r * r / var + jnp.log(2.0 * jnp.pi * var), 0.0)
     return full - jnp.sum(rows)
+
+
+def marginal_sd_draws(design, flat, sigma) -> np.ndarray:
+    """√(σ² + |v|²) of the real rows for draws (numpy; the model checks): ``flat`` holds
+    ``log_k`` (S, n) and optionally ``load_scale`` (S, L), ``sigma`` is (S, m)."""
+    rows = design.rows()
+    v = np.einsum("mkn,sn->smk", np.asarray(design.load_noise, np.float64)[rows], np.exp(-np.asarray(flat["log_k"])))
+    if "load_scale" in flat:
+        v = v * np.asarray(flat["load_scale"])[:, np.asarray(design.load_case)[rows]][:, :, None]
+    return np.sqrt(np.asarray(sigma) ** 2 + np.sum(v * v, axis=2))
 
 
 def dense_covariance(design, log_k, sigma, load_scale=None) -> np.ndarray:
