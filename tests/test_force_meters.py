@@ -245,3 +245,93 @@ def FakeNetFTBox(**kw):
     from stiffbayes.testing.fake_netft import FakeNetFT
 
     return FakeNetFT("127.0.0.9", 49152, **kw)
+
+
+# ============================================================== configuration and wiring
+_RIG = """
+name = "cfg"
+robot = "ur5"
+[sensors.wire]
+type = "wire_potentiometer"
+anchor = [0.9, 0.0, 0.3]
+offset = [0.5, 0.0, 0.0]
+sigma = 2e-6
+[loads.pull]
+type = "force_pull"
+force = 40.0
+direction = [0.0, 0.0, -1.0]
+offset = [0.5, 0.0, 0.0]
+[hardware]
+robot = "ur"
+host = "127.0.0.3"
+load_handler = "automatic"
+[hardware.force_rig]
+driver = "fake-ur-force-rig"
+host = "127.0.0.3"
+[hardware.sensor]
+port = "/dev/null"
+length_m = 1.524
+supply_volts = 10.0
+"""
+
+
+def _rig(extra: str):
+    import tomllib
+
+    from stiffbayes.campaign.rig import rig_from_dict
+
+    return rig_from_dict(tomllib.loads(_RIG + extra), where="rig.toml")
+
+
+def test_force_meter_table_is_validated_and_its_driver_checked_before_anything_opens():
+    from stiffbayes.campaign.backends import check_rig_drivers
+    from stiffbayes.campaign.config import CampaignConfig
+    from stiffbayes.campaign.measured_load import check_force_meter
+    from stiffbayes.hardware.config import HardwareConfig
+    from stiffbayes.hardware.drivers import driver_names, list_drivers
+
+    assert {"ur-wrist-ft", "ati-netft", "modbus-loadcell"} <= set(list_drivers())
+    hw = HardwareConfig.from_rig(_rig('[hardware.force_meter]\ndriver = "ati-netft"\nhost = "127.0.0.9"\nforce_sd = 0.1\n'
+                                      'moment_sd = 0.01\n'))
+    assert hw.force_meter["driver"] == "ati-netft"
+    assert ("[hardware.force_meter]", "ati-netft") in driver_names({"force_meter": hw.force_meter})
+    check_force_meter(hw)  # its keys: fine
+    with pytest.raises(ConfigurationError, match=r"\[hardware.force_meter\]: missing key 'driver'"):
+        HardwareConfig.from_rig(_rig('[hardware.force_meter]\nhost = "127.0.0.9"\n'))
+    bad = HardwareConfig.from_rig(_rig('[hardware.force_meter]\ndriver = "ati-netft"\nhost = "127.0.0.9"\nforce_sd = 0.1\n'))
+    with pytest.raises(ConfigurationError, match="missing key 'moment_sd'"):
+        check_force_meter(bad)
+    rig = _rig('[hardware.force_meter]\ndriver = "no-such-meter"\n')
+    with pytest.raises(ConfigurationError, match="driver 'no-such-meter' is not an installed driver"):
+        check_rig_drivers(CampaignConfig(rig=rig), HardwareConfig.from_rig(rig))
+    raw = _rig('[hardware.force_meter]\ndriver = "os:system"\n')
+    with pytest.raises(ConfigurationError, match="names code to import"):
+        check_rig_drivers(CampaignConfig(rig=raw), HardwareConfig.from_rig(raw))
+
+
+def test_simulation_force_meter_measures_the_simulators_true_load():
+    from stiffbayes.campaign.backends import make_backends
+    from stiffbayes.campaign.config import demo_config, simulation_from_dict
+    from stiffbayes.campaign.routes import home_pose
+    import dataclasses
+
+    cfg = demo_config()
+    sim = simulation_from_dict({**cfg.simulation, "force_meter": {"sigma_force": 0.5, "sigma_moment": 0.02}, "pull_bias": -0.05},
+                               cfg.rig.robot, "[simulation]")
+    with pytest.raises(ConfigurationError, match="unknown key 'force_meter.sigma'"):
+        simulation_from_dict({"force_meter": {"sigma": 1.0}}, cfg.rig.robot, "[simulation]")
+    cfg = dataclasses.replace(cfg, simulation=sim)
+    b = make_backends(cfg, home_pose(cfg.rig.robot, cfg.rig.envelope, cfg.settings.home))
+    try:
+        from stiffbayes.hardware.sim import SimulatedForceMeter
+
+        assert isinstance(b.force_meter, SimulatedForceMeter)
+        pull = next(l for l in cfg.rig.loads if type(l).__name__ == "ForcePull")
+        b.force_meter.zero()
+        b.robot.apply_load(pull)
+        w, sd = b.force_meter.read()
+        true = b.robot.tcp_wrench()
+        assert np.all(np.abs(w - true) < 5 * sd) and np.linalg.norm(true[:3]) == pytest.approx(0.95 * float(pull.force), rel=1e-9)
+        np.testing.assert_allclose(sd, [0.5] * 3 + [0.02] * 3)
+    finally:
+        b.close()

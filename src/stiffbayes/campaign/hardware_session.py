@@ -144,6 +144,9 @@ def describe_hardware(rig, hw: HardwareConfig | None = None) -> list[str]:
         drv = hw.force_rig["driver"]
         how = "a raw module:callable, imported only with --allow-driver" if ":" in drv else "installed driver"
         lines.append(f"loads: automatic, force rig {drv!r} ({how}; NOT started)")
+    if hw.force_meter is not None:
+        keys = ", ".join(f"{k} = {v!r}" for k, v in hw.force_meter.items() if k != "driver")
+        lines.append(f"loads measured by force meter {hw.force_meter['driver']!r} (NOT opened): {keys}")
     lines.append("the robot moves only with --armed and the operator's confirmation")
     return lines
 
