@@ -109,8 +109,9 @@ class SerialBox(SerialSensor):
             return None
         return (float(x[0]) if self.timestamp else None), x[int(self.timestamp):] * self.factor
 
-    def acquire(self, t_call: float) -> np.ndarray:
-        """``n_average`` lines (n, N) taken after host monotonic time ``t_call`` (shared, see the module)."""
+    def acquire(self, t_call: float):
+        """``(rows (n, N) in V or m, unparseable lines, stale lines)``: ``n_average`` lines taken after
+        host monotonic time ``t_call``, shared by every channel whose call came before it began (the module)."""
         with self._lock:
             last = self._last
             if last is None or last[0] < t_call:
