@@ -17,7 +17,8 @@ Rig TOML (driver ``natnet``, an entry point of ``stiffbayes.drivers``)::
     [hardware.sensors.tracker]
     driver = "natnet"
     server = "192.168.1.20"        # Motive's address (Streaming: unicast, local interface)
-    local_address = "192.168.1.10" # this computer's address on that network (default 127.0.0.1)
+    local_address = "192.168.1.10" # this computer's address on that network (default: 127.0.0.1 for a
+                                   # loopback server, else 0.0.0.0, every interface)
     command_port = 1510            # Motive's command port (data_port 1511: not used in unicast)
     rigid_body = "tool_body"       # the streaming ID (an integer) or the asset's name
     # marker = [1, 1]              # or a labeled marker: [model id, marker id] (point output)
@@ -157,7 +158,11 @@ class NatNetTracker:
         server = table.get("server")
         if not isinstance(server, str) or not server.strip():
             raise ConfigurationError(f"{where}: missing key 'server' (Motive's address, e.g. server = \"192.168.1.20\")")
-        local = table.get("local_address", "127.0.0.1")
+        try:
+            loop = ipaddress.ip_address(server.strip()).is_loopback
+        except ValueError:
+            loop = False
+        local = table.get("local_address", "127.0.0.1" if loop else "0.0.0.0")  # noqa: S104 - unicast replies come back to it
         for key, v in (("server", server), ("local_address", local)):
             try:
                 ipaddress.ip_address(v)

@@ -36,7 +36,9 @@ it as ``latency_s``). The estimate is trusted once the stream has run ``clock_wa
 
 Averaging and outliers: :func:`robust_pose_mean`, the serial sensor's median/MAD rule
 (:func:`stiffbayes.hardware.serial_sensor.robust_mean`) per component; a sample out on
-any component is dropped whole; rotations are averaged as small rotations about the
+any component is dropped whole (the threshold ``outlier_k`` raised to
+:math:`\Phi^{-1}(1 - (1 - \Phi(k))/m)` for m components, so that a Gaussian sample is
+dropped about as often as by a 1-component sensor); rotations are averaged as small rotations about the
 first sample's (:math:`\bar R = \exp(\overline{\log(R_i R_0^T)}) R_0`).
 
 Frames. The instrument reports the tracked body in its own *world* frame; ``base_from_world``
@@ -58,6 +60,7 @@ import time
 
 import numpy as np
 from scipy.spatial.transform import Rotation
+from scipy.stats import norm
 
 from stiffbayes.errors import ConfigurationError, HardwareError
 
@@ -299,9 +302,13 @@ def robust_pose_mean(samples: np.ndarray, k: float) -> tuple[np.ndarray, dict]:
         comps = np.concatenate([x[:, :3], d], axis=1)
     else:
         comps = x
+    # a sample is dropped when any component is out; the per-component threshold is raised
+    # (Šidák) so that a Gaussian sample is dropped about as often as one of a 1-component sensor
+    m = comps.shape[1]
+    k_m = float(norm.isf(norm.sf(k) / m)) if m > 1 else k
     keep = np.ones(len(x), dtype=bool)
-    for j in range(comps.shape[1]):
-        keep &= robust_mean(comps[:, j], k)[1]
+    for j in range(m):
+        keep &= robust_mean(comps[:, j], k_m)[1]
     if not keep.any():
         keep[:] = True
     mean_c = comps[keep].mean(axis=0)
