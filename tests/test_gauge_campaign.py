@@ -298,6 +298,14 @@ def test_three_gauges_campaign_from_the_command_line_with_a_plugin_gauge(rigdir,
         assert info.value.code == 0, out.err[-3000:]
         assert "ARMED" in out.err and "target ±30% reached" in out.out
         assert all(d.n_requests >= 10 for d in devs.values())  # every gauge read, unloaded and loaded
+        # resume: the store allows no raw driver; --rig (the same sensor table) or --allow-driver does
+        with pytest.raises(SystemExit) as info:
+            main(["campaign", "resume", str(store), "--no-progress"])
+        err = capsys.readouterr().err
+        assert info.value.code == 2 and err.count("\n") == 1 and str(store) in err and f"--allow-driver {PLUGIN}" in err
+        with pytest.raises(SystemExit) as info:
+            main(["campaign", "resume", str(store), "--no-progress", "--rig", str(rigdir / "rig.toml")])
+        assert info.value.code == 0, capsys.readouterr().err[-3000:]
     finally:
         for fd in (master, slave):
             if fd is not None:
