@@ -236,3 +236,17 @@ def test_outlier_frames_are_dropped(server, truth):
         p = tr.read()
         assert tr.last_stats["n_rejected"] >= 1
         np.testing.assert_allclose(p[:3], expected_pose(TCP_A)[:3], atol=5 * 20e-6 / np.sqrt(8))
+
+
+def test_the_campaign_opens_it_by_entry_point_and_checks_its_components(server):
+    from stiffbayes.campaign.backends import open_instrument
+    from stiffbayes.mechanics.sensors import PointTracker, PoseTracker
+
+    t = table(server) | {"driver": "natnet"}
+    inst = open_instrument("tracker", t, PoseTracker((0.1, 0.0, 0.05), 1e-5), "rig.toml")
+    try:
+        assert isinstance(inst, NatNetTracker) and inst.read().shape == (6,)
+    finally:
+        inst.close()
+    with pytest.raises(ConfigurationError, match="reads 6 component\\(s\\) but rig sensor 'tracker' \\(point_tracker\\) has 3"):
+        open_instrument("tracker", t, PointTracker((0.1, 0.0, 0.05), 1e-5), "rig.toml")

@@ -91,7 +91,7 @@ command_port = {port}
 rigid_body = "tool_body"
 base_from_world = {bfw}
 n_average = {n}
-timeout_s = 0.6
+timeout_s = 1.0
 connect_timeout_s = 1.0
 latency_s = 0.004
 """,
@@ -102,7 +102,7 @@ port = {port}
 output = "point"
 base_from_world = {bfw}
 n_average = {n}
-timeout_s = 0.6
+timeout_s = 1.0
 connect_timeout_s = 1.0
 """}
 
