@@ -1,0 +1,228 @@
+"""Misspecification study (issue 12 part 5): what the vjm fit, the checks and --compare do on data
+from effects the vjm model does not have.
+
+For each effect of the realistic simulator (:mod:`stiffbayes.hardware.sim_effects`) at its
+realistic magnitude (the numbers and their sources are in that module's docstring:
+harmonic-drive three-slope curve K1 = 0.65 K2, K3 = 1.3 K2 split at catalogue torques;
+an arc-minute lost-motion band; the UR5's two long links as aluminium tubes; fixture
+errors offset 2 mm / anchor 3 mm; load error 1 % and a -3 % pulley loss; drift 1e-3 of
+the reading per s; 1 % gross outliers of 20 σ), on the demo's rig (examples/rig_sim.toml:
+a 20 µm point tracker, its masses and pulls) with 30 random safe poses, each replicate
+records:
+
+- the vjm fit (Laplace): relative bias of each joint's median, coverage of the truth by
+  its 95 % interval, and ``checks.misfit`` (the power of the checks);
+- for the effects a model of :mod:`stiffbayes.inference.models` represents (``hd`` for
+  the harmonic drive, ``links`` for link compliance, the ``loads`` / ``drift`` /
+  ``fixture`` nuisance terms for load errors, drift and fixture errors): the matching
+  model's fit, its coverage, and which of the two PSIS-LOO prefers
+  (:func:`stiffbayes.inference.compare.compare_models`).
+
+``--curve`` adds the detection power against effect size for the harmonic drive and the
+links (the effect's departure from vjm scaled by 0.25 ... 2).
+
+Usage::
+
+    python experiments/misspecification.py [--replicates N] [--curve] [--sigma-scale F]
+        [--out experiments/results/misspecification.json] [--workers N | --scheduler URL | --serial]
+
+Every replicate is seeded by its index (experiments/_replicates.py): the same results
+however many workers run it. All fits are Laplace (importance-resampled for hd), the
+fast path: NUTS on hd is ~180x slower (experiments/model_compare.py).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+if str(Path(__file__).resolve().parent) not in sys.path:
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _replicates  # noqa: E402
+
+_replicates.pin_threads()
+
+import numpy as np  # noqa: E402
+
+N_EXP = 30
+EFFECTS = ("none", "harmonic_drive", "hysteresis", "links", "fixture", "load_error", "drift", "outliers")
+#: the model (and nuisance terms) that represents each effect, where one does
+MATCHING = {"harmonic_drive": ("hd", ()), "links": ("links", ()), "fixture": ("vjm", ("fixture",)),
+            "load_error": ("vjm", ("loads",)), "drift": ("vjm", ("drift",))}
+CURVE_SCALES = (0.25, 0.5, 1.0, 2.0)
+RIG = Path(__file__).resolve().parents[1] / "examples" / "rig_sim.toml"
+
+
+def _effects(robot, k, effect: str, scale: float = 1.0) -> dict:
+    from stiffbayes.hardware.sim_effects import realistic_effects
+
+    real = realistic_effects(robot, k)
+    if effect == "none":
+        return {}
+    if effect == "harmonic_drive":
+        hd = dict(real["harmonic_drive"])
+        hd["k1"] = list(np.asarray(k) * (1.0 - 0.35 * scale))
+        hd["k3"] = list(np.asarray(k) * (1.0 + 0.30 * scale))
+        return {"harmonic_drive": hd}
+    if effect == "links":
+        tubes = [dict(t, e=float(t["e"]) / scale) for t in real["links"]]  # compliance x scale
+        return {"links": tubes}
+    if effect == "load_error":
+        return {"load_error_sd": real["load_error_sd"], "pull_bias": real["pull_bias"]}
+    if effect == "drift":
+        return {"drift_per_s": real["drift_per_s"]}
+    if effect == "outliers":
+        return {"outlier_rate": real["outlier_rate"], "outlier_sd": real["outlier_sd"]}
+    return {effect: real[effect]}
+
+
+def simulate(i: int, effect: str, scale: float = 1.0, sigma_scale: float = 1.0):
+    """(dataset, k_true) of replicate ``i``: 30 random safe poses, loads in turn, the rig's tracker."""
+    from stiffbayes.campaign.rig import load_rig
+    from stiffbayes.data.table import make_dataset
+    from stiffbayes.design.protocols import random_design
+    from stiffbayes.hardware.sim import SimulatedRobot
+    from stiffbayes.mechanics.loads import wrench_base
+    from stiffbayes.mechanics.sensors import differential
+
+    rig = load_rig(RIG)
+    rob = rig.robot
+    rng = _replicates.replicate_rng(12, i)
+    k = np.asarray(rob.nominal_stiffness, np.float64) * np.exp(0.2 * rng.standard_normal(rob.n_joints))
+    seed = _replicates.replicate_seed(12, i)
+    sim = SimulatedRobot(rob, k, seed=seed, effects=_effects(rob, k, effect, scale) or None)
+    (name, sensor), = rig.sensors.items()
+    sigma = float(sensor.sigma) * sigma_scale
+    sensor = type(sensor)(sensor.offset_tool, sigma)
+    backend = sim.sensor(sensor, sigma=sigma, name=name)
+    q_rows, w_rows, values = [], [], []
+    for e, q in enumerate(random_design(rob, N_EXP, seed=seed, envelope=rig.envelope)):
+        ld = rig.loads[e % len(rig.loads)]
+        unloaded, loaded = sim.measure(q, ld, backend)
+        qa = sim.actual_q()
+        q_rows.append(qa)
+        w_rows.append(np.asarray(wrench_base(rob, ld, qa)))
+        values.append(np.asarray(differential(sensor, unloaded, loaded)))
+    loads = dict(zip(rig.load_names, rig.loads))
+    ds = make_dataset("ur5", {name: sensor}, np.array(q_rows), np.array(w_rows), {name: np.array(values)}, loads=loads)
+    return ds, k
+
+
+def _summary(post, k):
+    d = post.to_dict(0.95)
+    med = np.array([j["median"] for j in d["joints"]])
+    inside = [bool(j["ci_low"] <= kj <= j["ci_high"]) for j, kj in zip(d["joints"], k)]
+    return {"bias": list(med / k - 1.0), "covered": inside}
+
+
+def replicate(i: int, effect: str, scale: float = 1.0, sigma_scale: float = 1.0, compare: bool = True) -> dict:
+    from stiffbayes.inference.fits import fit
+
+    ds, k = simulate(i, effect, scale, sigma_scale)
+    t0 = time.perf_counter()
+    vjm = fit(ds, method="laplace", num_chains=1, num_samples=2000, seed=i, progress=False)
+    out = {"effect": effect, "scale": scale, "index": i, "vjm": _summary(vjm, k), "vjm_wall_s": time.perf_counter() - t0,
+           "misfit": bool(vjm.checks["misfit"]) if vjm.checks else None}
+    if compare and effect in MATCHING:
+        model, nuisance = MATCHING[effect]
+        t0 = time.perf_counter()
+        post = fit(ds, method="laplace", model=model, nuisance=nuisance, num_chains=1, num_samples=2000, seed=i, progress=False)
+        out["matching"] = {"model": model, "nuisance": list(nuisance), **_summary(post, k), "wall_s": time.perf_counter() - t0,
+                           "misfit": bool(post.checks["misfit"]) if post.checks else None}
+        import arviz as az
+
+        cmp = az.compare({"vjm": vjm.idata, "matching": post.idata}, ic="loo")
+        best = str(cmp.index[0])
+        # the preferred model: the simplest within two standard errors of the best (inference.compare.TIE_SE)
+        from stiffbayes.inference.compare import TIE_SE
+
+        dse = float(cmp.loc["vjm", "dse"]) if best == "matching" else 0.0
+        diff = float(cmp.loc["vjm", "elpd_diff"]) if best == "matching" else 0.0
+        out["prefers_matching"] = bool(best == "matching" and diff > TIE_SE * dse)
+    return out
+
+
+class _Task:
+    """One replicate of one cell (picklable, for the Dask workers)."""
+
+    def __init__(self, cells, sigma_scale, compare):
+        self.cells, self.sigma_scale, self.compare = cells, sigma_scale, compare
+
+    def __call__(self, j: int):
+        effect, scale, i = self.cells[j]
+        return replicate(i, effect, scale, self.sigma_scale, self.compare)
+
+
+def binomial_band(n: int, p: float = 0.95, level: float = 0.99) -> tuple[float, float]:
+    """The central ``level`` band of a Binomial(n, p) proportion."""
+    from scipy import stats
+
+    lo, hi = stats.binom.interval(level, n, p)
+    return float(lo / n), float(hi / n)
+
+
+def aggregate(rows: list) -> dict:
+    cells: dict = {}
+    for r in rows:
+        cells.setdefault((r["effect"], r["scale"]), []).append(r)
+    out = []
+    for (effect, scale), rs in sorted(cells.items(), key=lambda kv: (EFFECTS.index(kv[0][0]), kv[0][1])):
+        cov = np.array([x["vjm"]["covered"] for x in rs], bool)
+        bias = np.array([x["vjm"]["bias"] for x in rs])
+        row = {"effect": effect, "scale": scale, "n": len(rs), "vjm_coverage": float(cov.mean()),
+               "vjm_coverage_per_joint": list(cov.mean(0)), "vjm_median_abs_bias": list(np.median(np.abs(bias), 0)),
+               "misfit_rate": float(np.mean([bool(x["misfit"]) for x in rs])),
+               "vjm_wall_s": float(np.median([x["vjm_wall_s"] for x in rs]))}
+        m = [x for x in rs if "matching" in x]
+        if m:
+            mc = np.array([x["matching"]["covered"] for x in m], bool)
+            row.update(matching_model=m[0]["matching"]["model"], matching_nuisance=m[0]["matching"]["nuisance"],
+                       matching_coverage=float(mc.mean()), matching_coverage_per_joint=list(mc.mean(0)),
+                       matching_misfit_rate=float(np.mean([bool(x["matching"]["misfit"]) for x in m])),
+                       prefers_matching_rate=float(np.mean([x["prefers_matching"] for x in m])),
+                       matching_wall_s=float(np.median([x["matching"]["wall_s"] for x in m])))
+            n_int = len(m) * len(m[0]["matching"]["covered"])
+            row["coverage_band_99"] = binomial_band(n_int)
+        out.append(row)
+    return {"cells": out}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--replicates", type=int, default=20)
+    ap.add_argument("--curve", action="store_true", help="power against effect size for harmonic_drive and links")
+    ap.add_argument("--effects", default=",".join(EFFECTS))
+    ap.add_argument("--sigma-scale", type=float, default=1.0, help="the tracker's sigma times this (0.1: a 2 um sensor)")
+    ap.add_argument("--no-compare", action="store_true")
+    ap.add_argument("--out", default=str(Path(__file__).resolve().parent / "results" / "misspecification.json"))
+    _replicates.add_arguments(ap)
+    a = ap.parse_args(argv)
+    effects = [e.strip() for e in a.effects.split(",") if e.strip()]
+    cells = [(e, 1.0, i) for e in effects for i in range(a.replicates)]
+    if a.curve:
+        cells += [(e, s, i) for e in ("harmonic_drive", "links") for s in CURVE_SCALES if s != 1.0 for i in range(a.replicates)]
+    opts = _replicates.options(a)
+    t0 = time.perf_counter()
+    rows = _replicates.map_replicates(_Task(cells, a.sigma_scale, not a.no_compare), range(len(cells)), **opts)
+    res = aggregate(rows)
+    res.update(replicates=a.replicates, n_experiments=N_EXP, sigma_scale=a.sigma_scale, wall_s=time.perf_counter() - t0,
+               how=_replicates.describe(opts), digest=_replicates.digest(rows))
+    for c in res["cells"]:
+        line = (f"{c['effect']:>15s} x{c['scale']:<4g} n={c['n']:3d}  vjm coverage {c['vjm_coverage']:.2f}  "
+                f"misfit {c['misfit_rate']:.2f}  |bias| max {max(c['vjm_median_abs_bias']):.3f}")
+        if "matching_coverage" in c:
+            line += (f"  | {c['matching_model']}{'+' + ','.join(c['matching_nuisance']) if c['matching_nuisance'] else ''}: "
+                     f"coverage {c['matching_coverage']:.2f} (99% band {c['coverage_band_99'][0]:.2f}-{c['coverage_band_99'][1]:.2f}), "
+                     f"LOO prefers it {c['prefers_matching_rate']:.2f}")
+        print(line)
+    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(a.out).write_text(json.dumps(res, indent=1))
+    print(f"wrote {a.out} ({res['wall_s']:.0f} s, {res['how']})")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
