@@ -13,7 +13,9 @@ Then the power against misspecifications the linear-spring model does not have:
 - ``gravity_joint2``: joint 2 softens with its gravity torque, x_2 (1 + 0.3 (|τ_g,2| − mean) / sd).
 
 Usage: ``python experiments/model_checks_calibration.py [N] [--power M] [--sigma-scale F]
-[--out results/model_checks.json]``; ``--timing --out results/model_checks_timing.json``
+[--out results/model_checks.json] [--workers N | --scheduler tcp://host:8786 | --serial]``
+(the data sets are fitted on a local Dask cluster unless ``--serial``; each is seeded by
+its index: the same results however they ran, experiments/_replicates.py); ``--timing --out results/model_checks_timing.json``
 times a warm fit without and with the checks.
 """
 
@@ -25,15 +27,21 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
+if str(Path(__file__).resolve().parent) not in sys.path:  # _replicates.py lies beside this script
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _replicates  # noqa: E402 - the replicate runner (serial, LocalCluster or a Dask scheduler)
 
-import stiffbayes as sb
-from stiffbayes.data import table as data
-from stiffbayes.inference.fits import fit
-from stiffbayes.inference.priors import default_prior
-from stiffbayes.kinematics.chain import jacobian_base
-from stiffbayes.mechanics import loads, sensors
-from stiffbayes.mechanics.elastostatics import gravity_torques
+_replicates.pin_threads()  # the workers' thread settings here too, before NumPy/JAX load: same bits serial or not
+
+import numpy as np  # noqa: E402
+
+import stiffbayes as sb  # noqa: E402
+from stiffbayes.data import table as data  # noqa: E402
+from stiffbayes.inference.fits import fit  # noqa: E402
+from stiffbayes.inference.priors import default_prior  # noqa: E402
+from stiffbayes.kinematics.chain import jacobian_base  # noqa: E402
+from stiffbayes.mechanics import loads, sensors  # noqa: E402
+from stiffbayes.mechanics.elastostatics import gravity_torques  # noqa: E402
 
 K_TRUE = np.array([1.2e5, 0.8e5, 4.0e4, 1.5e4, 0.9e4, 1.1e4])
 SIGMA = 2e-6
@@ -71,25 +79,44 @@ def simulate(robot, n_exp, seed, kind="none", *, sigma=SIGMA, sidecar_sigma=True
     return data.make_dataset(robot, {"tracker": tr}, q, w, {"tracker": y}), truth
 
 
-def run(n_sets, n_exp=20, methods=("exact-linear", "laplace"), kinds=KINDS, n_power=None, sigma=SIGMA):
+def _check_replicate(method, kind, n_exp, sigma, i):
+    """Data set ``10_000 + i`` of one (method, misspecification): what its model checks said.
+
+    Returns None when the fit refused the data set (e.g. exact-linear on a set that bounds
+    no stiffness), else the misfit flag, diagnosis, χ² p, reasons, outliers, truth, wall time.
+    """
     robot = sb.load_robot("ur5")
     prior = default_prior(robot, space="compliance")
+    ds, truth = simulate(robot, n_exp, 10_000 + i, kind, sigma=sigma, sidecar_sigma=(method == "exact-linear"))
+    t0 = time.perf_counter()
+    try:
+        post = fit(ds, method=method, prior=prior, num_chains=1, num_samples=2000, seed=i, progress=False)
+    except sb.StiffbayesError:
+        return None
+    c = post.checks
+    return {"wall": time.perf_counter() - t0, "misfit": bool(c["misfit"]), "diagnosis": c["diagnosis"], "ppc_p": float(c["ppc_p"]),
+            "reasons": list(c["reasons"]), "outliers": list(c["outliers"]), "truth": truth}
+
+
+def run(n_sets, n_exp=20, methods=("exact-linear", "laplace"), kinds=KINDS, n_power=None, sigma=SIGMA, replicates=None):
+    """False-alarm rate and power; ``replicates``: keyword arguments of ``_replicates.map_replicates`` (serial)."""
+    import functools
+
     out = {"n_experiments": n_exp, "readings": 3 * n_exp, "sigma": sigma, "results": {}}
+    digests = []
     for method in methods:
         for kind in kinds:
             n = n_sets if kind == "none" else (n_power or n_sets)
+            reps = _replicates.map_replicates(functools.partial(_check_replicate, method, kind, n_exp, sigma), range(n),
+                                              **(replicates or {"serial": True}))
+            digests.append(_replicates.digest([r and {k: v for k, v in r.items() if k != "wall"} for r in reps]))
             fired, reasons, ppc, wall, right, failed, diags = 0, {}, [], [], 0, 0, {}
-            for s in range(n):
-                ds, truth = simulate(robot, n_exp, 10_000 + s, kind, sigma=sigma, sidecar_sigma=(method == "exact-linear"))
-                t0 = time.perf_counter()
-                try:
-                    post = fit(ds, method=method, prior=prior, num_chains=1, num_samples=2000, seed=s, progress=False)
-                except sb.StiffbayesError:  # e.g. exact-linear on a set that does not bound a stiffness
+            for c in reps:
+                if c is None:
                     failed += 1
                     continue
-                wall.append(time.perf_counter() - t0)
-                c = post.checks
-                fired += bool(c["misfit"])
+                wall.append(c["wall"])
+                fired += c["misfit"]
                 if c["diagnosis"]:
                     lab = c["diagnosis"].split(" (r =")[0]
                     diags[lab] = diags.get(lab, 0) + 1
@@ -99,7 +126,7 @@ def run(n_sets, n_exp=20, methods=("exact-linear", "laplace"), kinds=KINDS, n_po
                     key = "".join(ch for ch in key if not ch.isdigit()).strip()
                     reasons[key] = reasons.get(key, 0) + 1
                 if kind == "outlier":
-                    right += c["outliers"] == [truth["outlier_experiment"]]
+                    right += c["outliers"] == [c["truth"]["outlier_experiment"]]
                 if kind == "gravity_joint2":
                     right += bool(c["diagnosis"]) and "joint 2" in c["diagnosis"]
             n = n - failed
@@ -111,6 +138,7 @@ def run(n_sets, n_exp=20, methods=("exact-linear", "laplace"), kinds=KINDS, n_po
             out["results"][f"{method}/{kind}"] = res
             print(f"{method:13s} {kind:15s} n={n:4d} misfit rate {fired / n:6.3f}  {reasons}" + (f"  named right {right / n:.3f}" if "named_right" in res else "")
                   + f"  top diagnosis {next(iter(res['diagnoses']), None)}", flush=True)
+    out["replicates_sha256"] = _replicates.digest(digests)
     return out
 
 
@@ -151,6 +179,7 @@ def main(argv=None):
     ap.add_argument("--sigma-scale", type=float, default=1.0, help="noise sd as a multiple of 2e-6 m")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "model_checks.json"))
     ap.add_argument("--timing", action="store_true", help="only time a fit without and with the checks")
+    _replicates.add_arguments(ap)
     a = ap.parse_args(argv)
     if a.timing:
         out = timing()
@@ -158,7 +187,10 @@ def main(argv=None):
         Path(a.out).write_text(json.dumps(out, indent=2))
         print(f"wrote {a.out}")
         return
-    out = run(a.n, methods=tuple(a.methods.split(",")), n_power=a.power, sigma=SIGMA * a.sigma_scale)
+    opts = _replicates.options(a)
+    with _replicates.session(opts) as rep:
+        out = run(a.n, methods=tuple(a.methods.split(",")), n_power=a.power, sigma=SIGMA * a.sigma_scale, replicates=rep)
+    out["replicates_ran"] = _replicates.describe(opts)
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(json.dumps(out, indent=2))
     print(f"wrote {a.out}")
