@@ -314,3 +314,22 @@ def test_plugin_sensor_example_is_a_driver_only_when_allowed(monkeypatch):
         with pytest.raises(ConfigurationError, match="expected keys port"):
             open_instrument("g", {"driver": spec, "baud": 9600}, model, "rig.toml", allow=(spec,))
     assert importlib.import_module("plugin_sensor").DigimaticGauge.n_components == 1
+
+
+def test_box_with_addressed_requests():
+    x = [0.0011, -0.0022, 0.0033, 0.0044]
+    with FakeSerialBox([lambda i=i: x[i] for i in range(4)], mode="poll", request=b"M", addressed=True, timestamps=True,
+                       clock_skew_s=9.0, decimals=4) as box:
+        table = dict(request="M{channel}", timestamp=True)
+        chans = {f"g{i}": SerialBoxChannel.from_config({**_box_table(box.port, i, **table), "channels": 4}, where=f"g{i}")
+                 for i in (1, 3, 4)}  # channel 2 not in use: never asked
+        try:
+            read_together(chans)
+            n0 = box.n_requests
+            box.inject(b"junk\n")  # a bad answer: the same channel is asked again
+            vals, _t = read_together(chans)
+            assert [vals[f"g{i}"][0] for i in (1, 3, 4)] == pytest.approx([0.0011, 0.0033, 0.0044], abs=1e-9)
+            assert box.n_requests - n0 == 3 * 6 + 1 and chans["g1"].last_stats["n_bad_lines"] == 1
+        finally:
+            for c in chans.values():
+                c.close()

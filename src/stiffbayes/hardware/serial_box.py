@@ -17,6 +17,7 @@ streamed, or in answer to a request. Each rig sensor on the box is one
     unit = "mm"                 # of the values: m, cm, mm, um, in (distance) or V, mV (volts)
     timestamp = false           # true: the line's first field is the device clock [s]
     # request = "R"             # poll mode: written before each line
+    # request = "M{channel}"    # addressed: "M1", "M2", ... each answered by one channel, "[t_dev] v"
     baudrate = 115200
     n_average = 10              # lines averaged per reading (median/MAD outlier rejection)
     timeout_s = 1.0             # s for one complete line
@@ -47,8 +48,8 @@ import time
 import numpy as np
 
 from stiffbayes.errors import ConfigurationError
-from stiffbayes.hardware.serial_sensor import (_DISTANCE_UNITS, _VOLT_UNITS, Calibration, LineProtocol, SerialSensor,
-                                                _as_request, _is_number, robust_mean)
+from stiffbayes.hardware.serial_sensor import (_DISTANCE_UNITS, _VOLT_UNITS, MORE, Calibration, LineProtocol,
+                                                SerialSensor, _as_request, _is_number, robust_mean)
 
 __all__ = ["SerialBox", "SerialBoxChannel", "open_boxes"]
 
@@ -94,6 +95,8 @@ class SerialBox(SerialSensor):
         self.users: set = set()
         self._lock = threading.Lock()
         self._last = None  # (t_start, samples (n, N) in V or m, error)
+        self.addressed = self.protocol.request is not None and b"{channel}" in self.protocol.request
+        self._order, self._k, self._row, self._row_t = [], 0, None, []
 
     def expected(self) -> str:
         return ("t " if self.timestamp else "") + " ".join(f"ch{i + 1}" for i in range(self.channels))
@@ -109,6 +112,32 @@ class SerialBox(SerialSensor):
             return None
         return (float(x[0]) if self.timestamp else None), x[int(self.timestamp):] * self.factor
 
+    def _request(self) -> bytes:
+        if not self.addressed:
+            return self.protocol.request
+        return self.protocol.request.replace(b"{channel}", str(self._order[self._k]).encode())
+
+    def parse_part(self, line: bytes):
+        """Addressed mode: one channel's answer ``[t_dev] v``; MORE until every channel in use has
+        answered, then ``(the earliest of their times or None, (N,) row, NaN where not in use)``."""
+        try:
+            fields = [f for f in self._sep.split(line.decode("ascii").strip()) if f]
+            x = np.array([float(f) for f in fields], dtype=np.float64)
+        except (UnicodeDecodeError, ValueError):
+            return None
+        if x.size != 1 + self.timestamp or not np.all(np.isfinite(x)):
+            return None  # the same channel is asked again
+        self._row[self._order[self._k] - 1] = x[-1] * self.factor
+        if self.timestamp:
+            self._row_t.append(float(x[0]))
+        self._k += 1
+        if self._k < len(self._order):
+            return MORE
+        row, t = self._row.copy(), (min(self._row_t) if self.timestamp else None)
+        self._k, self._row_t = 0, []
+        self._row[:] = np.nan
+        return t, row
+
     def acquire(self, t_call: float):
         """``(rows (n, N) in V or m, unparseable lines, stale lines)``: ``n_average`` lines taken after
         host monotonic time ``t_call``, shared by every channel whose call came before it began (the module)."""
@@ -117,8 +146,11 @@ class SerialBox(SerialSensor):
             if last is None or last[0] < t_call:
                 time.sleep(self.gather_s)  # let the other channels' reads of this instant arrive
                 t_start = time.monotonic()
+                self._order = sorted(u.channel for u in self.users) or list(range(1, self.channels + 1))
+                self._k, self._row, self._row_t = 0, np.full(self.channels, np.nan), []
+                parse = self.parse_part if self.addressed else self.parse_line
                 try:
-                    rows, bad, stale = self._acquire(self.n_average, self.parse_line, self.expected())
+                    rows, bad, stale = self._acquire(self.n_average, parse, self.expected())
                     last = (t_start, np.asarray(rows, dtype=np.float64).reshape(-1, self.channels), None, bad, stale)
                 except Exception as err:  # noqa: BLE001 - every channel of this acquisition gets it
                     last = (t_start, None, err, 0, 0)

@@ -209,6 +209,9 @@ def _as_request(request, *, where: str = "request"):
     return request
 
 
+#: what a parser returns for a line that is one part of a sample (the next request follows)
+MORE = object()
+
 #: the prefix of a timestamped line (protocol key ``timestamp = true``): ``T=<device clock, s> ``
 TIME_PREFIX = rf"T\s*=\s*(?P<time>{_NUM})\s+"
 
@@ -491,7 +494,7 @@ class SerialSensor:
     def _acquire(self, n: int, parse, expected: str):
         """``n`` samples taken after this call: (payloads, unparseable lines, stale lines).
 
-        ``parse(line) -> None | (device time or None, payload)``. Everything buffered
+        ``parse(line) -> None | MORE | (device time or None, payload)``. Everything buffered
         before the call is discarded (the input buffer; a stream's first, maybe partial,
         line). Timestamped lines are judged by ``self.clock`` (:class:`DeviceClock`): those stamped before
         the call are dropped; none fresh within ``timeout`` (the device keeps sending
@@ -530,7 +533,7 @@ class SerialSensor:
                 try:
                     ser.reset_input_buffer()
                     self._buf.clear()
-                    ser.write(self.protocol.request)
+                    ser.write(self._request())
                 except serial.SerialTimeoutException:
                     raise HardwareError(
                         f"sensor on {self.port}: writing the request timed out after {self.timeout:g} s"
@@ -540,6 +543,8 @@ class SerialSensor:
             line = self._read_line()
             t_rx = time.monotonic()
             parsed = parse(line)
+            if parsed is MORE:  # one part of a sample (a box's addressed channel): ask for the next
+                continue
             if parsed is None:
                 bad += 1
                 self.n_bad_lines_total += 1
@@ -553,6 +558,10 @@ class SerialSensor:
             if parsed[0] is not None:
                 self.clock.add(t_rx, parsed[0])
             rows.append(parsed)
+
+    def _request(self) -> bytes:
+        """The request written before the next line (poll mode)."""
+        return self.protocol.request
 
     def read_samples(self, n: int | None = None):
         """``n`` (default ``n_average``) calibrated samples [m] and the unparseable line count.

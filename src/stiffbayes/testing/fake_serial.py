@@ -347,10 +347,13 @@ class FakeSerialDevice:
                     silent = self._silent
                 if silent:
                     continue
-                if cmd == self.request:
-                    self._emit()
-                else:
-                    self._write(b"ERR unknown command" + self.terminator)
+                self._answer(cmd)
+
+    def _answer(self, cmd: bytes) -> None:
+        if cmd == self.request:
+            self._emit()
+        else:
+            self._write(b"ERR unknown command" + self.terminator)
 
 
 class FakeSerialBox(FakeSerialDevice):
@@ -358,16 +361,32 @@ class FakeSerialBox(FakeSerialDevice):
 
     A line is ``[t_dev] v1 v2 ... vN`` (values in mm with ``decimals`` digits,
     separated by ``separator``; the device time first when ``timestamps``), streamed
-    or sent in answer to ``request``. ``value_fns[i]()`` is channel i+1's true value [m].
+    or sent in answer to ``request`` (``addressed``: ``<request><i>`` is answered by channel i's
+    value alone, ``[t_dev] v_i``). ``value_fns[i]()`` is channel i+1's true value [m].
     The other arguments and faults are :class:`FakeSerialDevice`'s (noise is drawn per
     channel; an outlier or garbage line spoils the whole line).
     """
 
-    def __init__(self, value_fns, *, separator: str = " ", **kw):
+    def __init__(self, value_fns, *, separator: str = " ", addressed: bool = False, **kw):
         kw.setdefault("protocol", "distance")
         self.value_fns = list(value_fns)
         self.separator = separator
+        self.addressed = bool(addressed)  # poll mode: "<request><i>" answered by channel i alone, "[t_dev] v_i"
+        self._channel = None
         super().__init__(None, **kw)
+
+    def _answer(self, cmd: bytes) -> None:
+        tail = cmd[len(self.request):]
+        if self.addressed and cmd.startswith(self.request) and tail.isdigit() and 1 <= int(tail) <= len(self.value_fns):
+            self._channel = int(tail)
+            try:
+                self._emit()
+            finally:
+                self._channel = None
+        elif self.addressed:
+            self._write(b"ERR unknown channel" + self.terminator)
+        else:
+            super()._answer(cmd)
 
     def set_channel(self, i: int, fn) -> None:
         """Channel ``i`` (1-based) reads ``fn()`` from now on."""
@@ -375,10 +394,13 @@ class FakeSerialBox(FakeSerialDevice):
             self.value_fns[int(i) - 1] = fn
 
     def _sample(self):
+        if self._channel is not None:
+            return float(self.value_fns[self._channel - 1]())
         return np.array([float(f()) for f in self.value_fns])
 
     def _body(self, x, t_dev: float) -> bytes:
-        fields = [f"{v * 1e3:.{self.decimals}f}" for v in np.broadcast_to(np.asarray(x, dtype=np.float64), (len(self.value_fns),))]
+        n = 1 if self._channel is not None else len(self.value_fns)
+        fields = [f"{v * 1e3:.{self.decimals}f}" for v in np.broadcast_to(np.asarray(x, dtype=np.float64), (n,))]
         if self.timestamps:
             fields.insert(0, f"{t_dev:.6f}")
         return self.separator.join(fields).encode()
