@@ -162,7 +162,7 @@ class NatNetTracker:
             loop = ipaddress.ip_address(server.strip()).is_loopback
         except ValueError:
             loop = False
-        local = table.get("local_address", "127.0.0.1" if loop else "0.0.0.0")  # noqa: S104 - unicast replies come back to it
+        local = table.get("local_address", "127.0.0.1" if loop else "0.0.0.0")  # unicast replies come back to it
         for key, v in (("server", server), ("local_address", local)):
             try:
                 ipaddress.ip_address(v)

@@ -262,7 +262,7 @@ class FakeNatNetServer:
                 return
             if len(data) < 4:
                 continue
-            mid, size = struct.unpack_from("<HH", data)
+            mid = struct.unpack_from("<H", data)[0]
             with self._lock:
                 self.n_requests += 1
                 if mid == NAT_DISCONNECT:
