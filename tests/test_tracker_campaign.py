@@ -13,6 +13,7 @@ command line (``stiffbayes campaign run --armed``, confirmed on a pseudo-termina
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import pty
 import subprocess
@@ -33,7 +34,7 @@ from stiffbayes.testing.fake_natnet import FakeNatNetServer
 from stiffbayes.testing.fake_tracker_stream import FakeTrackerStream
 from stiffbayes.testing.fake_ur import HOME_Q, FakeURController
 
-pytest.importorskip("natnet")
+NEEDS_NATNET = pytest.mark.skipif(importlib.util.find_spec("natnet") is None, reason="the natnet package is not installed")
 
 OFFSET = [0.5, 0.0, 0.0]  # the tracked point and the mass, tool frame
 MASS = 1.904
@@ -236,6 +237,7 @@ def _cli() -> list[str]:
     return [script] if os.path.exists(script) else [sys.executable, "-m", "stiffbayes"]
 
 
+@NEEDS_NATNET
 @pytest.mark.slow  # a fresh process compiles the campaign (~45 s)
 def test_cli_campaign_with_the_natnet_pose_tracker(rigdir, fake, ur5, k_true):
     with natnet_server(fake) as srv:
@@ -260,7 +262,7 @@ def test_cli_campaign_with_the_natnet_pose_tracker(rigdir, fake, ur5, k_true):
     assert inside[ident].sum() >= 4, (summary, k_true)
 
 
-@pytest.mark.parametrize("kind", ["stream", "natnet"])
+@pytest.mark.parametrize("kind", ["stream", pytest.param("natnet", marks=NEEDS_NATNET)])
 def test_instrument_faults_give_clear_errors_corrupt_nothing_and_resume_finishes(rigdir, fake, ur5, k_true, kind):
     make = natnet_server if kind == "natnet" else stream_server
     srv = make(fake)
