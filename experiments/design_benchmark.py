@@ -16,7 +16,21 @@ its store, safety layer and simulated robot) per strategy:
   (smooth worst relative width, :func:`stiffbayes.design.criteria.criterion_worst_rel`);
 - ``plan``: after every reading the optimal approximate design of the experiments still
   needed under the current posterior (:mod:`stiffbayes.design.optimal`), its
-  largest-weight candidate measured next.
+  largest-weight candidate measured next;
+- ``batched-plan``, ``batched-A``, ``batched-worst_rel``: load batches
+  (:mod:`stiffbayes.campaign.batch_plan`): the load hung once per batch of up to
+  ``--batch-size`` poses, visited along a nearest-neighbour + 2-opt tour in moveJ time;
+  the batch is the optimal approximate design's support under the load with the most
+  planned experiments per second (``plan``), or poses chosen greedily for the criterion
+  per second of the rig's cost model (``A``, ``worst_rel``).
+
+Wall time: every campaign runs on clocked backends (:mod:`stiffbayes.campaign.sim_clock`):
+each motion, settle, reading and load change advances a simulated clock by the rig's cost
+model (:mod:`stiffbayes.design.cost`; ``--load-change-s`` sets the load change, 60 s by
+default), and each replicate reports the simulated time at which the target was
+reached (``time_to_target_s``) beside the count. The per-experiment strategies hang
+and unhook the load at every experiment (what the loop does), the batched ones once
+per batch.
 
 Beside the counts, each replicate reports **the limit**: N* of the optimal approximate
 design (:func:`stiffbayes.design.optimal.design_limit`) over the replicate's own
@@ -45,6 +59,10 @@ row of panels per rig).
 
     python experiments/design_benchmark.py --replicates 20 --rigs demo,examples/rig_ur10_pose.toml \
         --strategies adaptive-A,oracle,adaptive-worst_rel,plan
+
+    # wall time (issue 14): the demo rig and the thesis's wire-potentiometer rig, 60 s load change
+    python experiments/design_benchmark.py --replicates 20 --rigs demo,examples/rig.toml \
+        --strategies adaptive-A,batched-A,random,thesis,oracle --load-change-s 60
 
 ``--time-demo`` instead times ``stiffbayes demo`` (a fresh process, compilation
 included; target: under 3 minutes on the 2-core CPU) and writes
@@ -79,6 +97,9 @@ STRATEGIES = {
     "oracle": dict(strategy="oracle", criterion="A"),
     "adaptive-worst_rel": dict(strategy="adaptive", criterion="worst_rel"),
     "plan": dict(strategy="plan"),
+    "batched-plan": dict(strategy="batched", criterion="worst_rel", batch_rule="plan"),
+    "batched-A": dict(strategy="batched", criterion="A", batch_rule="greedy"),
+    "batched-worst_rel": dict(strategy="batched", criterion="worst_rel", batch_rule="greedy"),
 }
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -87,14 +108,20 @@ def run_one(rig, prior, name: str, rep: int, args, workdir: Path) -> dict:
     robot = rig.robot
     rng = np.random.default_rng(np.random.SeedSequence([args.seed, rep]))
     log_k_true = rng.normal(np.asarray(prior.log_k_mean), np.asarray(prior.log_k_sd))
+    from stiffbayes.campaign.backends import make_backends
+    from stiffbayes.campaign.sim_clock import clocked
+
     settings = C.CampaignSettings(target=args.target, max_experiments=args.max_experiments, seed=rep, n_candidates=args.n_candidates,
-                                  laplace_draws=args.laplace_draws, refine=False, final_method="laplace", **STRATEGIES[name])
+                                  laplace_draws=args.laplace_draws, refine=False, final_method="laplace", batch_size=args.batch_size,
+                                  **STRATEGIES[name])
     sim = {"k_true": [float(v) for v in np.exp(log_k_true)], "seed": int(1000 + rep)}
     cfg = C.CampaignConfig(rig=rig, settings=settings, prior=prior, simulation=sim, source="benchmark")
     store = workdir / f"{name}-{rep}.db"
     t0 = time.perf_counter()
-    res = C.run_campaign(cfg, store, progress=False)
+    backends = clocked(make_backends(cfg, C.home_pose(rig.robot, rig.envelope, settings.home)), rig)
+    res = C.run_campaign(cfg, store, progress=False, backends=backends)
     wall = time.perf_counter() - t0
+    clock = backends.robot
     for suffix in ("", "-wal", "-shm"):
         p = Path(str(store) + suffix)
         if p.exists():
@@ -104,9 +131,13 @@ def run_one(rig, prior, name: str, rep: int, args, workdir: Path) -> dict:
     fs = res.summary()
     k_true = np.exp(log_k_true)
     covered = [bool(fs["ci_low"].iloc[j] <= k_true[j] <= fs["ci_high"].iloc[j]) for j in res.identifiable]
+    done_s = list(clock.loaded_at_s)  # the simulated time at which each measured experiment was done
     return {
         "rig": rig.name,
         "strategy": name,
+        "time_to_target_s": None if n_target is None or n_target > len(done_s) else float(done_s[n_target - 1]),
+        "clock_s": float(clock.clock_s),
+        "done_s": done_s,
         "covered": covered,
         "replicate": rep,
         "experiments_to_target": n_target,
@@ -138,6 +169,17 @@ def limit_one(rig, prior, rep: int, args) -> dict:
     d = design_limit(rig, pool, log_k_true, prior, target=args.target, joints=joints)
     return {"rig": rig.name, "replicate": rep, "limit": d.n_experiments, "limit_ceil": int(math.ceil(d.n_experiments - 1e-9)), "gap": d.gap,
             "support": int(d.support.size), "max_sensitivity": d.max_sensitivity, "wall_s": time.perf_counter() - t0}
+
+
+def _simulated(rig, load_change_s):
+    """The rig on the simulator (a hardware rig file's ``[hardware]`` replaced) with the given load-change time."""
+    import dataclasses
+
+    from stiffbayes.design.cost import cost_from_dict
+
+    table = rig.cost.to_dict() | {"load_change_s": float(load_change_s)}
+    cost = cost_from_dict(table, load_names=rig.load_names, speed=rig.envelope.speed_cap, acc=rig.envelope.acc_cap, where=f"{rig.source} [cost]")
+    return dataclasses.replace(rig, hardware={"robot": "sim"}, cost=cost)
 
 
 def _first_below(hist_n, hist, target):
@@ -179,6 +221,8 @@ def summarise(rows, limits, args) -> dict:
             "median_rmse_log_k": float(np.median([r["rmse_log_k"] for r in rs])),
             "mean_rmse_log_k": float(np.mean([r["rmse_log_k"] for r in rs])),
             "median_wall_s": float(np.median([r["wall_s"] for r in rs])),
+            "median_time_to_target_s": _median_censored([r.get("time_to_target_s") for r in rs], None),
+            "median_time_to_target_h": _median_censored([r.get("time_to_target_s") for r in rs], None) / 3600.0,
         }
     return out
 
@@ -284,6 +328,9 @@ def main(argv=None) -> int:
     ap.add_argument("--merge", default="", help="comma-separated design_benchmark.json files of separate runs: summarise them together")
     ap.add_argument("--rigs", default="demo", help="comma-separated: 'demo' and/or rig TOML paths (e.g. examples/rig_ur10_pose.toml)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--load-change-s", type=float, default=60.0, help="the rigs' load change time [s] (their [cost] table otherwise)")
+    ap.add_argument("--batch-size", type=int, default=8, help="poses per load batch of the batched strategies")
+    ap.add_argument("--no-limit", action="store_true", help="skip the limit N* (the optimal design at the true k) per replicate")
     ap.add_argument("--out", type=Path, default=RESULTS)
     ap.add_argument("--time-demo", action="store_true", help="only time `stiffbayes demo` (writes demo_timing.json)")
     args = ap.parse_args(argv)
@@ -305,7 +352,9 @@ def main(argv=None) -> int:
         ap.error(f"unknown strategy {unknown[0]!r} (known: {', '.join(STRATEGIES)})")
     rigs = []
     for spec in (x.strip() for x in args.rigs.split(",") if x.strip()):
-        rigs.append(rig_from_dict(C.DEMO_RIG, where="demo rig") if spec == "demo" else load_rig(spec))
+        rig = rig_from_dict(C.DEMO_RIG, where="demo rig") if spec == "demo" else load_rig(spec)
+        rig = _simulated(rig, args.load_change_s)
+        rigs.append(rig)
     args.out.mkdir(parents=True, exist_ok=True)
     rows, limits, t0 = [], [], time.perf_counter()
     partial = args.out / "design_benchmark.partial.json"
@@ -313,7 +362,8 @@ def main(argv=None) -> int:
         for rig in rigs:
             prior = Prior(np.log(np.asarray(rig.robot.nominal_stiffness)), args.prior_sd)
             for rep in range(args.rep_start, args.rep_start + args.replicates):
-                lim = limit_one(rig, prior, rep, args)
+                lim = limit_one(rig, prior, rep, args) if not args.no_limit else {"rig": rig.name, "replicate": rep, "limit": math.nan,
+                                                                                   "gap": math.nan, "support": 0, "wall_s": 0.0}
                 limits.append(lim)
                 print(f"[{time.perf_counter() - t0:7.0f} s] {rig.name} rep {rep:2d}: limit N* = {lim['limit']:.2f} (gap {lim['gap']:.1e}, "
                       f"{lim['support']} support points, {lim['wall_s']:.2f} s)", flush=True)
@@ -342,6 +392,16 @@ def report(rows, limits, rig_names, args, t0) -> int:
         if base is not None:
             checks["adaptive_over_random"] = _ratio(base, rnd)
             checks["adaptive_over_oracle"] = _ratio(base, orc)
+        t_base = summary.get("adaptive-A", {}).get("median_time_to_target_s")
+        for name, sm in summary.items():
+            if name.startswith("batched") and t_base is not None:
+                t_rnd = summary.get("random", {}).get("median_time_to_target_s")
+                checks[f"{name}_time_over_adaptive-A"] = _ratio(sm["median_time_to_target_s"], t_base)
+                checks[f"{name}_time_over_random"] = _ratio(sm["median_time_to_target_s"], t_rnd)
+                checks[f"{name}_experiments_over_adaptive-A"] = _ratio(sm["median_experiments_to_target"], base)
+                checks[f"{name}_meets_time_targets"] = bool((_ratio(sm["median_time_to_target_s"], t_base) or math.inf) <= 0.6
+                                                            and (t_rnd is None or (_ratio(sm["median_time_to_target_s"], t_rnd) or math.inf) <= 0.25)
+                                                            and (_ratio(sm["median_experiments_to_target"], base) or math.inf) <= 1.5)
         per_rig[rig_name] = {"summary": summary, "checks": checks, "limits": ll, "rows": rr}
     doc = {
         "benchmark": "design_benchmark",
@@ -359,11 +419,13 @@ def report(rows, limits, rig_names, args, t0) -> int:
     (args.out / "design_benchmark.partial.json").unlink(missing_ok=True)
     for rig_name, pr in per_rig.items():
         print(f"\n{rig_name}: limit N* median {pr['checks']['median_limit']:.2f} (duality gap median {pr['checks']['median_limit_gap']:.1e})")
-        print(f"{'strategy':19s} {'reached':>8s} {'median n':>9s} {'n/limit':>8s} {'coverage':>9s} {'band':>13s} {'median rmse':>12s}")
+        print(f"{'strategy':19s} {'reached':>8s} {'median n':>9s} {'n/limit':>8s} {'time [h]':>9s} {'coverage':>9s} {'band':>13s} {'median rmse':>12s}")
         for name, sm in pr["summary"].items():
             b = sm["coverage_band_95"]
             print(f"{name:19s} {sm['reached_target']:>4d}/{sm['replicates']:<3d} {sm['median_experiments_to_target']:>9.1f} "
-                  f"{sm['median_ratio_to_limit']:>8.2f} {sm['coverage']:>9.3f} {b[0]:>6.3f}-{b[1]:.3f} {sm['median_rmse_log_k']:>12.4f}")
+                  f"{sm['median_ratio_to_limit'] if sm['median_ratio_to_limit'] is not None else math.nan:>8.2f} {sm['median_time_to_target_h']:>9.3f} "
+                  f"{sm['coverage']:>9.3f} {b[0]:>6.3f}-{b[1]:.3f} {sm['median_rmse_log_k']:>12.4f}")
+        print("checks: " + ", ".join(f"{k} = {v:.3g}" if isinstance(v, float) else f"{k} = {v}" for k, v in pr["checks"].items() if "time" in k or "experiments_over" in k))
     print(f"wrote {args.out / 'design_benchmark.json'} and {args.out / 'design_benchmark.png'}")
     return 0
 

@@ -36,7 +36,7 @@ __all__ = [
     "DEMO_DESCRIPTION",
 ]
 
-STRATEGIES = ("adaptive", "random", "offline", "thesis", "oracle", "plan")
+STRATEGIES = ("adaptive", "random", "offline", "thesis", "oracle", "plan", "batched")
 _FINAL_METHODS = ("nuts", "laplace", "emcee")
 #: log-sd of the simulated truth around the robot's nominal stiffness (default)
 TRUTH_LOG_SD = 0.5
@@ -69,6 +69,11 @@ class CampaignSettings:
     model : the model the updates and the final fit use, "vjm" | "hd" | "links"
         (:mod:`stiffbayes.inference.models`); nuisance : its nuisance terms
         ("loads", "drift", "fixture")
+    batch_size : poses per load batch of the ``batched`` strategy (the load hung once;
+        :mod:`stiffbayes.campaign.batch_plan`; 1 = time-aware per experiment)
+    batch_rule : how ``batched`` fills a batch: "plan" (the optimal approximate design's
+        experiments per second) or "greedy" (the criterion per second, conditioned on the
+        batch's earlier poses); :func:`stiffbayes.design.batches.propose_batch`
     bracket : read unloaded–loaded–unloaded; the value is loaded − the mean of the two
         unloaded readings, so a baseline drifting linearly in time cancels
     """
@@ -93,6 +98,8 @@ class CampaignSettings:
     model: str = "vjm"
     nuisance: tuple = ()
     bracket: bool = False
+    batch_size: int = 8
+    batch_rule: str = "plan"
 
     def __post_init__(self):
         where = "campaign settings"
@@ -105,6 +112,8 @@ class CampaignSettings:
         object.__setattr__(self, "nuisance", nuisance)
         if not isinstance(self.bracket, bool):
             raise ConfigurationError(f"{where}: 'bracket' must be true or false, got {self.bracket!r}")
+        if self.batch_rule not in ("plan", "greedy"):
+            raise ConfigurationError(f"{where}: 'batch_rule' must be 'plan' or 'greedy', got {self.batch_rule!r}")
         if self.strategy not in STRATEGIES:
             raise ConfigurationError(f"{where}: 'strategy' must be one of {', '.join(STRATEGIES)}, got {self.strategy!r}")
         from stiffbayes.design.proposals import CRITERIA
@@ -122,7 +131,7 @@ class CampaignSettings:
         if not self.prob < 1:
             raise ConfigurationError(f"{where}: 'prob' must be in (0, 1), got {self.prob!r}")
         for name, lo in (("max_experiments", 1), ("seed", 0), ("n_candidates", 2), ("n_draws", 2), ("laplace_draws", 10),
-                         ("final_chains", 1), ("final_samples", 10), ("final_warmup", 0)):
+                         ("final_chains", 1), ("final_samples", 10), ("final_warmup", 0), ("batch_size", 1)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
                 raise ConfigurationError(f"{where}: {name!r} must be an integer >= {lo}, got {v!r}")

@@ -34,6 +34,8 @@ Strategies
 ``plan``      after every reading, the optimal approximate design of the experiments
               still needed under the current posterior (:mod:`stiffbayes.design.optimal`,
               ``next_experiment(..., plan=True)``); measures its largest-weight candidate.
+``batched``   load batches chosen for information per second of the rig's cost model, the
+              load hung once per batch (:mod:`stiffbayes.campaign.batch_plan`).
 
 Candidate poses and routes (:mod:`stiffbayes.campaign.routes`)
 ------------------------------------------------------
@@ -67,6 +69,7 @@ from typing import Callable
 import numpy as np
 
 from stiffbayes.campaign.backends import make_backends
+from stiffbayes.campaign.batch_plan import BatchProposer, BatchRunner, store_keys
 from stiffbayes.campaign.config import (
     DEMO_DESCRIPTION,
     DEMO_RIG,
@@ -136,6 +139,7 @@ class PlannedExperiment:
     why: str
     slot: int | None = None  # position in a fixed plan (offline / thesis)
     pool_index: int | None = None  # candidate of the pool it came from (adaptive, random)
+    batch: object = None  # its load batch (campaign.batch_plan.BatchMember) or None
 
 
 # =================================================================== proposers
@@ -153,8 +157,9 @@ class _Proposer:
         rig, s = self.rig, self.s
         self.pool = None
         self.plan = None
-        if s.strategy in ("adaptive", "random", "oracle", "plan"):
+        if s.strategy in ("adaptive", "random", "oracle", "plan", "batched"):
             self.pool = candidate_pool(rig.robot, rig.envelope, home, s.n_candidates, seed=s.seed)
+            self.batches = BatchProposer(config, self.pool, home)  # used by "batched"
         elif s.strategy == "offline":
             d = offline_design(rig.robot, rig, s.max_experiments, prior, n_candidates=s.n_candidates, seed=s.seed)
             m = rig.envelope.joint_margin
@@ -177,6 +182,8 @@ class _Proposer:
                 return None
             q, li, why = self.plan[slot]
             return PlannedExperiment(np.asarray(q), li, s.strategy, None, why, slot)
+        if s.strategy == "batched":
+            return self.batches.next(step, draws, excluded, PlannedExperiment)
         rng = np.random.default_rng(np.random.SeedSequence([s.seed, step, 0xD1CE]))
         if s.strategy == "random":
             keep = np.array([i for i in range(len(self.pool)) if i not in excluded])
@@ -376,6 +383,7 @@ class _Session:
         self.safe = SafeRobot(self.backends.robot, self.rig.robot, self.rig.envelope, armed=armed, is_real=self.backends.is_real,
                               on_refusal=lambda reason: None)
         self.progress, self.out = progress, out
+        self.runner = BatchRunner()  # measures the members of load batches
 
     def run(self) -> CampaignResult:
         t0 = time.perf_counter()
@@ -432,7 +440,7 @@ class _Session:
                         break
                 idx = self._plan_in_store(plan)
                 try:
-                    q_act, wrench = _measure(store, self.safe, self.backends, rig, s, self.home, idx, plan)
+                    q_act, wrench = (_measure if plan.batch is None else self.runner.measure)(store, self.safe, self.backends, rig, s, self.home, idx, plan)
                 except SafetyError as err:
                     store.log_refusal(plan.q, str(err), experiment=idx, load=rig.loads[plan.load_index])
                     n_refused += 1
@@ -460,6 +468,7 @@ class _Session:
             bar.close()
             raise
         bar.close()
+        self.runner.finish(self.safe, self.backends)
         hf = final.summary(s.prob, warn=False)["rel_halfwidth"].to_numpy()
         reached = target_reached(hf, self.identifiable, s.target)
         blob = _netcdf_bytes(final)
@@ -499,7 +508,8 @@ class _Session:
 
     def _plan_in_store(self, plan: PlannedExperiment) -> int:
         crit = plan.criterion if plan.slot is None else f"{plan.criterion}#{plan.slot}"
-        idx = self.store.add_experiment(plan.q, self.rig.loads[plan.load_index], load_index=plan.load_index, criterion=crit, score=plan.score)
+        idx = self.store.add_experiment(plan.q, self.rig.loads[plan.load_index], load_index=plan.load_index, criterion=crit, score=plan.score,
+                                       **store_keys(plan, self.store))
         self.store.mark_experiment(idx, "planned", reason=plan.why)  # why it was chosen, kept for a redo
         return idx
 
@@ -617,7 +627,7 @@ def dry_run(config_or_rig, *, n: int | None = None, strategy: str | None = None,
     truth = np.asarray(config.simulation["k_true"]) if s.strategy == "oracle" and config.simulation else None
     proposer = _Proposer(config, home, truth, prior)
     fitter = _Fitter(rig, prior, s)
-    count = {"adaptive": 1, "oracle": 1, "plan": 1, "random": n or 5}.get(s.strategy, n or s.max_experiments)
+    count = {"adaptive": 1, "oracle": 1, "plan": 1, "batched": 1, "random": n or 5}.get(s.strategy, n or s.max_experiments)
     plans, q_now = [], home
     speed, acc = float(rig.envelope.speed_cap), float(rig.envelope.acc_cap)
     out(f"dry run: {s.strategy} campaign on rig {rig.name!r} ({rig.robot.name}); home q = {np.round(home, 4).tolist()} rad; nothing moves")
@@ -633,6 +643,6 @@ def dry_run(config_or_rig, *, n: int | None = None, strategy: str | None = None,
         except SafetyError as err:
             verdict = f"REFUSED: {err}"
         out(f"  experiment {i}: moveJ to q = {np.round(plan.q, 4).tolist()} rad ({verdict}); load {rig.load_names[plan.load_index]!r}; {plan.why}")
-    if s.strategy in ("adaptive", "oracle", "plan"):
+    if s.strategy in ("adaptive", "oracle", "plan", "batched"):
         out("  (later adaptive experiments depend on the measurements and are chosen while the campaign runs)")
     return plans

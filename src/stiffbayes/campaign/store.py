@@ -195,7 +195,8 @@ class StoreRecords:
         return int(rows[0][0])
 
     # ---------------------------------------------------------------- experiments
-    def add_experiment(self, q, load=None, *, wrench=None, load_index: int | None = None, criterion: str | None = None, score: float | None = None, index: int | None = None) -> int:
+    def add_experiment(self, q, load=None, *, wrench=None, load_index: int | None = None, criterion: str | None = None, score: float | None = None, index: int | None = None,
+                       batch: int | None = None, batch_order: int | None = None) -> int:
         """Plan an experiment (status ``planned``) and return its index.
 
         Parameters
@@ -208,6 +209,7 @@ class StoreRecords:
             replaced) when the experiment is marked measured.
         load_index : index of the load in the rig's list (optional)
         criterion, score : how it was chosen (optional)
+        batch, batch_order : the load batch it was planned in and its place in the batch's route (optional)
         index : explicit index (default: one more than the largest so far)
         """
         n = self._require_campaign()
@@ -224,8 +226,10 @@ class StoreRecords:
                 raise StoreError(f"{self._where}: experiment {idx} already exists")
             now = _now()
             con.execute(
-                "INSERT INTO experiment (idx, q, load, load_index, wrench, status, criterion, score, planned_at, updated_at) VALUES (?, ?, ?, ?, ?, 'planned', ?, ?, ?, ?)",
-                (int(idx), qj, lj, None if load_index is None else int(load_index), wj, criterion, sc, now, now),
+                "INSERT INTO experiment (idx, q, load, load_index, wrench, status, criterion, score, planned_at, updated_at, batch, batch_order) "
+                "VALUES (?, ?, ?, ?, ?, 'planned', ?, ?, ?, ?, ?, ?)",
+                (int(idx), qj, lj, None if load_index is None else int(load_index), wj, criterion, sc, now, now,
+                 None if batch is None else int(batch), None if batch_order is None else int(batch_order)),
             )
             return int(idx)
 
@@ -282,9 +286,9 @@ class StoreRecords:
     def experiments(self) -> pd.DataFrame:
         """All experiments as a DataFrame (q, wrench, measured_wrench, wrench_sd as arrays or None; load as its table)."""
         rows = self._read("SELECT idx, q, load, load_index, wrench, status, reason, criterion, score, planned_at, measured_at, "
-                          "measured_wrench, wrench_sd FROM experiment ORDER BY idx")
+                          "measured_wrench, wrench_sd, batch, batch_order FROM experiment ORDER BY idx")
         cols = ["experiment", "q", "load", "load_index", "wrench", "status", "reason", "criterion", "score", "planned_at", "measured_at",
-                "measured_wrench", "wrench_sd"]
+                "measured_wrench", "wrench_sd", "batch", "batch_order"]
         recs = []
         for r in rows:
             rec = dict(zip(cols, r))
