@@ -335,3 +335,73 @@ def test_simulation_force_meter_measures_the_simulators_true_load():
         np.testing.assert_allclose(sd, [0.5] * 3 + [0.02] * 3)
     finally:
         b.close()
+
+
+def test_modbus_loadcell_over_rtu_on_a_pty_pair():
+    """The RTU framer over a serial line: pymodbus's serial server and client on two ptys bridged by a thread."""
+    import asyncio
+    import os
+    import select
+    import threading
+    import time
+
+    from pymodbus.server import ModbusSerialServer
+    from pymodbus.simulator import DataType, SimData, SimDevice
+
+    from stiffbayes.hardware.modbus_cell import ModbusLoadCell
+
+    (ma, sa), (mb, sb) = os.openpty(), os.openpty()
+    import tty
+
+    for fd in (sa, sb):
+        tty.setraw(fd)
+    stop = threading.Event()
+
+    def bridge():  # the RS-485 line between the two ends
+        while not stop.is_set():
+            r, _, _ = select.select([ma, mb], [], [], 0.05)
+            for fd in r:
+                try:
+                    data = os.read(fd, 4096)
+                except OSError:
+                    continue
+                os.write(mb if fd == ma else ma, data)
+
+    threading.Thread(target=bridge, daemon=True).start()
+    value = {"raw": 0}
+
+    async def action(function_code, start_address, address, count, current_registers, set_values):
+        raw = value["raw"] & 0xFFFFFFFF
+        current_registers[0], current_registers[1] = raw >> 16, raw & 0xFFFF
+        return None
+
+    device = SimDevice(id=1, simdata=[SimData(0, count=8, values=0, datatype=DataType.REGISTERS)], action=action)
+    loop = asyncio.new_event_loop()
+    box = {}
+
+    async def main():
+        box["server"] = ModbusSerialServer(device, port=os.ttyname(sb), baudrate=115200)
+        await box["server"].serve_forever()
+
+    th = threading.Thread(target=lambda: loop.run_until_complete(main()), daemon=True)
+    th.start()
+    time.sleep(0.3)
+    try:
+        cell = ModbusLoadCell.from_config({"transport": "rtu", "serial_port": os.ttyname(sa), "baudrate": 115200, "unit_id": 1,
+                                           "register": 0, "scale": 0.001, "force_sd": 0.05, "n_samples": 3, "timeout_s": 0.5},
+                                          where="rig [hardware.force_meter]")
+        value["raw"] = 500  # 0.5 N of pretension
+        cell.zero()
+        value["raw"] = 500 + 25_000  # 25 N
+        w0 = np.array([0.0, 0.0, -30.0, 0.0, 15.0, 0.0])  # nominal 30 N down, 0.5 m out
+        w, sd = cell.read(nominal_wrench=w0)
+        np.testing.assert_allclose(w, w0 * 25.0 / 30.0, rtol=1e-12)
+        np.testing.assert_allclose(sd, np.abs(w0) * 0.05 / 30.0, rtol=1e-12)
+        cell.close()
+    finally:
+        if "server" in box:
+            asyncio.run_coroutine_threadsafe(box["server"].shutdown(), loop).result(5)
+        stop.set()
+        th.join(5)
+        for fd in (ma, sa, mb, sb):
+            os.close(fd)
