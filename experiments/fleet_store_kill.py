@@ -249,6 +249,7 @@ def main(argv=None) -> None:
     ap.add_argument("--kills", type=int, default=2)
     ap.add_argument("--experiments", type=int, default=4)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--timeout", type=float, default=3000.0, help="seconds the whole study may take")
     ap.add_argument("--out", type=Path, default=HERE / "results" / "fleet_store_kill.json")
     args = ap.parse_args(argv)
     if args.child:
@@ -261,11 +262,12 @@ def main(argv=None) -> None:
 
     with tempfile.TemporaryDirectory() as d:
         if args.store:
-            res = run_fleet_kill(args.store, robots=args.robots, kills=args.kills, n_exp=args.experiments, seed=args.seed, workdir=Path(d))
+            res = run_fleet_kill(args.store, robots=args.robots, kills=args.kills, n_exp=args.experiments, seed=args.seed, workdir=Path(d),
+                                 timeout_s=args.timeout)
         else:
             with PgCluster() as pg:
                 res = run_fleet_kill(pg.create_database("fleet_kill"), robots=args.robots, kills=args.kills, n_exp=args.experiments,
-                                     seed=args.seed, workdir=Path(d))
+                                     seed=args.seed, workdir=Path(d), timeout_s=args.timeout)
     print(f"{res['robots']} campaign processes on one PostgreSQL store, {res['total_kills']} SIGKILLs, "
           f"{res['max_processes_alive_together']} processes alive at once, all committing together for {res['all_committing_together_s']:.1f} s, "
           f"{res['wall_s']:.0f} s wall")

@@ -148,7 +148,9 @@ def test_campaign_run_and_resume_in_the_fleet_store_through_the_cli(url, tmp_pat
     assert (c.serial, c.model, c.site, c.controller_version, c.status, c.n_measured, c.n_readings) == \
         ("UR5-A", "ur5", "hall-2", "5.11.1", "finished", 3, 9)
     # the same records in both stores (the same code built their rows): times and ids aside
-    assert pgs[0]["config"] == lite[0]["config"] and pgs[0]["rig"] == lite[0]["rig"] and pgs[0]["status"] == "finished"
+    drop = lambda cfg: {k: v for k, v in cfg.items() if k != "source"}  # noqa: E731 - the campaign files differ by name only
+    assert pgs[0]["config"]["source"].endswith("fleet.toml")
+    assert drop(pgs[0]["config"]) == drop(lite[0]["config"]) and pgs[0]["rig"] == lite[0]["rig"] and pgs[0]["status"] == "finished"
     cols = ["experiment", "status", "load_index", "criterion"]
     pd.testing.assert_frame_equal(pgs[1][cols], lite[1][cols])
     np.testing.assert_array_equal(np.stack(pgs[1].q), np.stack(lite[1].q))
@@ -157,7 +159,7 @@ def test_campaign_run_and_resume_in_the_fleet_store_through_the_cli(url, tmp_pat
     pd.testing.assert_frame_equal(pgs[3][0], lite[3][0])
     assert pgs[3][1] == lite[3][1]
     assert [(f["step"], f["method"], f["summary"]) for f in pgs[4]] == [(f["step"], f["method"], f["summary"]) for f in lite[4]]
-    assert pgs[4][-1]["posterior"] == lite[4][-1]["posterior"] is not None or pgs[4][-1]["posterior"] is not None
+    assert pgs[4][-1]["posterior"] is not None and lite[4][-1]["posterior"] is not None  # netCDF bytes, stored whole
 
 
 def _sqlite_store(path: Path, n: int, seed: int) -> None:
@@ -251,13 +253,17 @@ def test_robot_lock_is_per_robot_and_dies_with_its_holder(url):
         locate("mysql://h/db")
 
 
+@pytest.mark.slow
 def test_campaign_processes_on_three_robots_killed_and_resumed(pg, tmp_path, tmp_path_factory):
     # the study of experiments/fleet_store_kill.py, small: 3 robots at once, each killed once
+    # (6+ campaign processes, each paying its own JAX start: ~1 min on 2 idle cores)
     spec = importlib.util.spec_from_file_location("fleet_store_kill", ROOT / "experiments" / "fleet_store_kill.py")
     mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    sys.modules.setdefault(spec.name, mod)  # its dataclasses look their module up
+    spec.loader.exec_module(sys.modules[spec.name])
+    mod = sys.modules[spec.name]
     res = mod.run_fleet_kill(pg.create_database("kill3"), robots=3, kills=1, n_exp=3, seed=7, workdir=tmp_path,
-                             env=cache_env(tmp_path_factory), timeout_s=600)
+                             env=cache_env(tmp_path_factory), timeout_s=800)
     assert not res["problems"], res["problems"]
     assert res["total_lost"] == res["total_changed"] == res["total_duplicated"] == 0
     assert res["total_kills"] >= 2 and res["total_reported_committed"] >= 3 * 9
