@@ -327,7 +327,9 @@ def _rig_allowance(rig_path, hw: HardwareConfig, store) -> tuple:
     if theirs != hw.force_rig:
         raise ConfigurationError(f"{store}: its [hardware.force_rig] {hw.force_rig!r} is not the one {rig_path} declares "
                                  f"({theirs!r}); --rig allows nothing")
-    return ((theirs["driver"],) if theirs is not None and ":" in theirs["driver"] else ()) + sensors
+    meter = their_hw.force_meter  # a raw force-meter driver: allowed when the store's table is the same
+    meters = (meter["driver"],) if meter is not None and meter == hw.force_meter and ":" in meter["driver"] else ()
+    return ((theirs["driver"],) if theirs is not None and ":" in theirs["driver"] else ()) + sensors + meters
 
 
 def resume_campaign(store_path, *, armed: bool = False, confirm=None, prompt=None, out=None, progress: bool = True,

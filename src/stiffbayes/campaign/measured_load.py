@@ -101,10 +101,10 @@ class GuardedForceMeter:
         self._live("zeroing the force meter")
         self._epoch = self.guard.epoch()
         call = getattr(self.guard, "_call", None)
-        if call is not None:  # a UR command (zeroFtSensor) failing on a dead link is a link fault
-            call("zeroFtSensor", self.meter.zero)
+        if call is not None and getattr(self.meter, "on_robot_link", False):
+            call("zeroFtSensor", self.meter.zero)  # a UR command failing on a dead link is a link fault
         else:
-            self.meter.zero()
+            self.meter.zero()  # the meter's own faults stay its own (one line naming its table)
 
     def read(self, **kw):
         if self._epoch is None:

@@ -57,6 +57,7 @@ class URWristFT:
 
     n_components = 6
     needs_nominal = False
+    on_robot_link = True  # zero() is a UR command: the campaign's guard classifies its failures
 
     def __init__(self, robot, *, n_samples: int = 25, force_sd: float = 3.5, moment_sd: float = 0.2,
                  timeout_s: float = 2.0, where: str = "[hardware.force_meter] ur-wrist-ft"):
