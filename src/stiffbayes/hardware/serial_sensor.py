@@ -511,19 +511,25 @@ class SerialSensor:
         if self.protocol.request is None:
             self._read_line()  # the first line after a flush may be a fragment: drop it
         rows, bad, last_bad, n_fresh, t_progress = [], 0, b"", 0, None
+        fresh, n_judged, o_judged = [], 0, None  # rows judged so far, against the estimate o_judged
         while True:
+            judged, offset = True, None
             if rows and rows[-1][0] is not None:
-                offset = self.clock.offset()[0]
-                fresh = [p for t, p in rows if t is not None and self.clock.fresh(t, t_call)] if self.clock.trusted else None
+                offset, judged = self.clock.offset()[0], self.clock.trusted
+                if judged:  # O(1) a line unless the estimate moved (then every row is judged again)
+                    new = rows if offset != o_judged else rows[n_judged:]
+                    ok = [p for t, p in new if t is not None and self.clock.fresh(t, t_call)]
+                    fresh = ok if offset != o_judged else fresh + ok
+                    n_judged, o_judged = len(rows), offset
             else:
-                offset, fresh = None, [p for _, p in rows]
-            if fresh is not None:
+                fresh = [p for _, p in rows]
+            if judged:
                 if len(fresh) >= n:
                     return fresh[:n], bad, len(rows) - len(fresh)
                 now = time.monotonic()
                 if t_progress is None or len(fresh) > n_fresh:
                     n_fresh, t_progress = len(fresh), now
-                elif now - t_progress > self.timeout:
+                elif now - t_progress > self.timeout and (self._caught_up() or now - t_call > 10 * self.timeout):
                     self.clock.reset()  # the device clock may have been reset: the next read estimates anew
                     raise HardwareError(
                         f"sensor on {self.port}: no fresh sample within the {self.timeout:g} s time-out: "
@@ -558,6 +564,13 @@ class SerialSensor:
             if parsed[0] is not None:
                 self.clock.add(t_rx, parsed[0])
             rows.append(parsed)
+
+    def _caught_up(self) -> bool:
+        """Nothing received is left to parse (a late backlog is judged to its end before a refusal)."""
+        try:
+            return b"\n" not in self._buf and self._ser.in_waiting == 0
+        except (serial.SerialException, OSError, termios.error, AttributeError):
+            return True
 
     def _request(self) -> bytes:
         """The request written before the next line (poll mode)."""
