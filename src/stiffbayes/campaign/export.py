@@ -25,7 +25,11 @@ def export_table(store_path, out) -> tuple[Path, Path]:
         (``data.csv`` -> ``data.toml``, :func:`stiffbayes.data.sidecar.sidecar_path`).
 
     Written by :func:`stiffbayes.data.table.write_table` (validated, atomic). The ``sigma``
-    column is left out when no reading has one. Returns (table path, sidecar path).
+    column is left out when no reading has one. An experiment whose load a force meter
+    measured has the measured wrench in ``fx_N .. mz_Nm`` and, when any has one, the
+    table carries ``sd_fx_N .. sd_mz_Nm`` (0 for a load taken at its nominal wrench;
+    :meth:`~stiffbayes.campaign.store.CampaignStore.readings_table`). Returns (table path,
+    sidecar path).
     """
     from stiffbayes.data import table as _data
     from stiffbayes.data.sidecar import Meta
