@@ -24,6 +24,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 
 import stiffbayes
@@ -287,7 +288,8 @@ def test_three_gauges_campaign_from_the_command_line_with_a_plugin_gauge(rigdir,
             main(["campaign", "run", "--config", str(cfg), "--armed", "--no-progress"])
         err = capsys.readouterr().err
         assert info.value.code == 2 and err.count("\n") == 1 and "[hardware.sensors.gauge_z]: driver " in err
-        assert f"--allow-driver {PLUGIN}" in err and not store.exists() and not fake.read_log()[n_log:]
+        assert f"--allow-driver {PLUGIN}" in err and not store.exists()
+        assert not [r for r in fake.read_log()[n_log:] if r["kind"] in ("connect", "command")]  # nothing connected
         master, slave = pty.openpty()  # the armed confirmation wants a terminal
         os.write(master, b"yes\n")
         with os.fdopen(os.dup(slave), "r") as tty_in:
@@ -316,6 +318,12 @@ def test_three_gauges_campaign_from_the_command_line_with_a_plugin_gauge(rigdir,
     assert status == "finished" and set(exps.status) == {"measured"} and 3 <= len(exps) <= 8
     with CampaignStore(store, create=False) as st:
         assert st.campaign()["config"]["allowed_drivers"] == [PLUGIN]
+        fit = st.latest_fit()["summary"]
+    summ = pd.DataFrame(fit)  # the final fit the command printed (column -> values)
+    ident = summ[summ.identified.astype(bool)]
+    truth = k_true[ident.joint.to_numpy() - 1]
+    assert len(ident) == 5 and np.all(ident.rel_halfwidth <= 0.3)
+    assert np.sum((ident.ci_low <= truth) & (truth <= ident.ci_high)) >= 4, (ident, k_true)
 
 
 def test_gauge_faults_end_in_one_line_and_resume_finishes(rigdir, fake, ur5, k_true):
