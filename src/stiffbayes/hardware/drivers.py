@@ -66,8 +66,10 @@ def list_drivers() -> dict[str, str]:
     """The installed drivers: entry-point name -> its target ``"module:attr"`` (sorted by name).
 
     The package's own (``pyproject.toml``): ``fake-ur-force-rig``
-    (:class:`stiffbayes.testing.fake_ur.PlantForceRig`, the fake controller's force rig)
-    and ``serial`` (:class:`stiffbayes.hardware.serial_sensor.SerialSensor`).
+    (:class:`stiffbayes.testing.fake_ur.PlantForceRig`, the fake controller's force rig),
+    ``serial`` (:class:`stiffbayes.hardware.serial_sensor.SerialSensor`), the network
+    trackers and the force meters ``ur-wrist-ft``, ``ati-netft``, ``modbus-loadcell``
+    (:mod:`stiffbayes.hardware.force_meters`).
     """
     return {ep.name: ep.value for ep in sorted(metadata.entry_points(group=GROUP), key=lambda e: e.name)}
 
