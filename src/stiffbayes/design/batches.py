@@ -103,7 +103,7 @@ def _plan_batches(draws, rig, pool, h_all, q_start, cost, mask, n_b, *, target, 
     the load whose batch has the most planned experiments per second of
     :func:`~stiffbayes.design.cost.batch_time` (NN + 2-opt route) wins. Returns
     (best, rates) as the greedy loop of :func:`propose_batch` does."""
-    from stiffbayes.design.optimal import plan_design
+    from stiffbayes.design.optimal import optimal_design, plan_design
     from stiffbayes.design.proposals import unexcitable_joints
     from stiffbayes.design.route import route_order
 
@@ -113,10 +113,18 @@ def _plan_batches(draws, rig, pool, h_all, q_start, cost, mask, n_b, *, target, 
     h_used = np.array(h_all)
     h_used[mask] = 0.0
 
-    def solve(loads_on):
-        h = h_used.copy()
-        h[:, [i for i in range(n_l) if i not in loads_on]] = 0.0
-        des, _ = plan_design(draws, rig, pool, target=target, prob=prob, joints=joints, n_draws=n_draws, seed=seed, h=h.reshape(-1, m, n))
+    des0, f0 = plan_design(draws, rig, pool, target=target, prob=prob, joints=joints, n_draws=n_draws, seed=seed, h=h_used.reshape(-1, m, n))
+    f0 = np.asarray(f0).reshape(c, n_l, n, n)
+    cov_d = np.cov(np.asarray(draws), rowvar=False)
+    prec = np.linalg.inv(0.5 * (cov_d + cov_d.T))
+    t_sd = np.where(np.isfinite(des0.targets), np.sqrt(np.where(np.isfinite(des0.targets), des0.targets, 1.0)), 1.0)
+
+    def solve(loads_on):  # the same plan (information, precision, targets) with some loads left out
+        if len(loads_on) == n_l:
+            return des0, np.asarray(des0.u, dtype=np.float64).reshape(c, n_l)
+        f = f0.copy()
+        f[:, [i for i in range(n_l) if i not in loads_on]] = 0.0
+        des = optimal_design(f.reshape(-1, n, n), prec, t_sd, joints=joints)
         return des, np.asarray(des.u, dtype=np.float64).reshape(c, n_l)
 
     # the time of a plan: a load change (on and off) per load it uses, and a per-pose time
