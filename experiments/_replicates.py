@@ -112,9 +112,22 @@ def _setup_worker() -> str:
     return os.environ.get("XLA_FLAGS", "")
 
 
-def _run_replicate(fn, i):
+def _run_chunk(fn, chunk):
+    """A worker's task: the replicates of one chunk of indices, in order."""
     _setup_worker()
-    return fn(i)
+    return [fn(i) for i in chunk]
+
+
+def _chunks(idx: list, n_workers: int, per_worker: int) -> list[list]:
+    """Contiguous chunks of ``idx``: ``per_worker`` per worker (fewer when there are fewer indices).
+
+    One task per replicate costs a scheduler round trip each (milliseconds, far more on
+    a loaded machine) against fits of tens of milliseconds; a few chunks per worker keep
+    the overhead small and still balance the load.
+    """
+    m = max(1, min(len(idx), n_workers * per_worker))
+    bounds = [round(j * len(idx) / m) for j in range(m + 1)]
+    return [idx[a:b] for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
 
 
 class _Shipped:
@@ -191,14 +204,16 @@ def _client(scheduler: str | None, workers: int | None):
         client = Client(scheduler, set_as_default=False)
         return client, None
     n = workers or _available_cores()
+    # the scheduler always serves HTTP (health, metrics; the dashboard when bokeh is there):
+    # on the loopback interface at a free port, like the scheduler and workers themselves
     cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
-                           dashboard_address=None, env=worker_environment(), silence_logs=40)
+                           dashboard_address="127.0.0.1:0", env=worker_environment(), silence_logs=40)
     return Client(cluster, set_as_default=False), cluster
 
 
 def map_replicates(fn: Callable[[int], Any], indices: Iterable[int], *, scheduler: str | None = None,
                    workers: int | None = None, serial: bool = False, progress: str | None = None,
-                   client=None) -> list:
+                   client=None, chunks_per_worker: int = 4) -> list:
     """``[fn(i) for i in indices]``, run serially or on Dask workers; results in index order.
 
     Parameters
@@ -219,6 +234,9 @@ def map_replicates(fn: Callable[[int], Any], indices: Iterable[int], *, schedule
         A label: print ``label: done/n`` to stderr every 10 % of the replicates.
     client : distributed.Client, optional
         An existing client (its cluster is left running); overrides scheduler/workers.
+    chunks_per_worker : int
+        The indices go out as this many contiguous chunks per worker (one task each):
+        fewer round trips through the scheduler; the results do not depend on it.
 
     Returns
     -------
@@ -231,9 +249,11 @@ def map_replicates(fn: Callable[[int], Any], indices: Iterable[int], *, schedule
     t0 = time.perf_counter()
 
     def report(done: int) -> None:
-        if progress and (done % step == 0 or done == n):
+        if progress and (done // step != report.last // step or done == n):
+            report.last = done
             print(f"  {progress}: {done}/{n} replicates, {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
 
+    report.last = 0
     if serial or n == 0:
         out = []
         for i in idx:
@@ -247,16 +267,18 @@ def map_replicates(fn: Callable[[int], Any], indices: Iterable[int], *, schedule
         from distributed import as_completed
 
         tag = uuid.uuid4().hex[:8]
-        task = _Shipped(functools.partial(_run_replicate, fn))
-        futures = client.map(task, idx, key=[f"replicate-{tag}-{i}" for i in idx], pure=False)
+        n_workers = max(1, len(client.scheduler_info().get("workers", {})))
+        chunks = _chunks(idx, n_workers, chunks_per_worker)
+        task = _Shipped(functools.partial(_run_chunk, fn))
+        futures = client.map(task, chunks, key=[f"replicates-{tag}-{p}" for p in range(len(chunks))], pure=False)
         position = {f.key: p for p, f in enumerate(futures)}
-        out: list = [None] * n
+        parts: list = [None] * len(chunks)
         done = 0
         for fut in as_completed(futures, loop=client.loop):
-            out[position[fut.key]] = fut.result()  # raises the replicate's own exception
-            done += 1
+            parts[position[fut.key]] = fut.result()  # raises the replicate's own exception
+            done += len(parts[position[fut.key]])
             report(done)
-        return out
+        return [r for part in parts for r in part]
     finally:
         if own:
             client.close()

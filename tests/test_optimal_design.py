@@ -4,6 +4,7 @@ worst-relative-width criterion."""
 from __future__ import annotations
 
 import inspect
+import math
 
 import numpy as np
 import pytest
@@ -151,7 +152,8 @@ def test_next_experiment_plan_exposes_the_plan(rig):
     prop = next_experiment(draws, rig, candidates=pool, plan=True, refine=False)
     assert prop.criterion == "plan" and prop.plan_n_remaining > 1
     assert prop.plan_weights.sum() == pytest.approx(prop.plan_n_remaining, rel=1e-2)
-    assert np.all(np.diff(prop.plan_weights) <= 0) and prop.score == pytest.approx(prop.plan_weights[0])
+    # the next experiment first (the exact plan's pick, O.PLAN_PICK), then the measure by weight
+    assert np.all(np.diff(prop.plan_weights[1:]) <= 0) and prop.score == pytest.approx(prop.plan_weights[0])
     np.testing.assert_array_equal(prop.q, prop.plan_q[0])
     assert prop.load_index == prop.plan_load_index[0]
     assert np.all(np.asarray(pose_ok(rig.robot, rig.envelope, prop.plan_q)[0]))
@@ -209,3 +211,67 @@ def test_worst_rel_equals_brute_force():
             want[c, l] = phi(np.diag(cov)) - np.mean([phi(np.diag(p)) for p in post])
     got = criterion_worst_rel(draws, robot, {"t": sensor}, q, loads, cov=cov, target=0.12, prob=0.9)
     np.testing.assert_allclose(got, want, rtol=1e-8)
+
+
+def _small_case(seed, k=7, n=3):
+    """Rank-2 information of k candidates on n joints, a weak prior."""
+    rng = np.random.default_rng(seed)
+    g = rng.standard_normal((k, 2, n)) * rng.uniform(0.5, 3.0, (k, 1, 1))
+    return np.einsum("kai,kaj->kij", g, g), 0.5 * np.eye(n)
+
+
+def _brute_force_exact(f, p, s, n_max=10):
+    """The fewest integer experiments meeting every target, by enumerating all multisets."""
+    import itertools
+
+    k, n = f.shape[0], f.shape[1]
+    for total in range(n_max + 1):
+        for combo in itertools.combinations_with_replacement(range(k), total):
+            c = np.bincount(np.array(combo, dtype=int), minlength=k).astype(float)
+            if np.all(np.diag(np.linalg.inv(p + np.einsum("k,kij->ij", c, f))) <= s**2 * (1 + 1e-9)):
+                return total
+    return None
+
+
+def test_exact_design_meets_the_targets_with_the_fewest_experiments():
+    """Rounding + repair + exchange reaches the brute-force integer optimum on small pools,
+    and every exact design needs at least ⌈N*⌉ experiments."""
+    for seed in range(1, 8):
+        f, p = _small_case(seed)
+        s = 0.25
+        d = O.optimal_design(f, p, s)
+        c = O.exact_design(f, p, s, design=d, pairs=True)
+        assert c.dtype.kind == "i" and np.all(c >= 0)
+        var = np.diag(np.linalg.inv(p + np.einsum("k,kij->ij", c.astype(float), f)))
+        assert np.all(var <= s**2 * (1 + 1e-9)), seed
+        best = _brute_force_exact(f, p, s)
+        assert best is not None and math.ceil(d.n_experiments - 1e-9) <= best
+        assert c.sum() == best, (seed, c.sum(), best, d.n_experiments)
+
+
+def test_exact_design_of_a_diagonal_case_is_the_sum_of_ceilings():
+    f, p, a, jj = _diagonal_case(seed=3)
+    s = 0.1
+    c = O.exact_design(f, p, s)
+    need = [math.ceil((1 / s**2 - p[j, j]) / a[jj == j].max() - 1e-12) for j in range(3)]
+    assert c.sum() == sum(need)
+    for j in range(3):  # all of a joint's experiments on its best candidate
+        best = np.flatnonzero(jj == j)[np.argmax(a[jj == j])]
+        assert c[best] == need[j]
+
+
+def test_plan_pick_exact_measures_the_exact_plan_first(rig):
+    from stiffbayes.campaign.routes import candidate_pool, home_pose
+
+    pool = candidate_pool(rig.robot, rig.envelope, home_pose(rig.robot, rig.envelope), 128, seed=2)
+    rng = np.random.default_rng(4)
+    draws = np.log(np.asarray(rig.robot.nominal_stiffness)) + 0.4 * rng.standard_normal((400, 6))
+    ex, f = O.plan_design(draws, rig, pool, pick="exact")
+    wt, _ = O.plan_design(draws, rig, pool, pick="weight")
+    assert wt.counts is None and np.all(np.diff(wt.u[wt.support]) <= 0)
+    assert ex.n_experiments == pytest.approx(wt.n_experiments, rel=1e-9)  # the same measure, another order
+    assert ex.counts is not None and ex.counts[ex.support[0]] > 0
+    assert set(ex.support[1:].tolist()) <= set(wt.support.tolist())
+    assert ex.counts.sum() >= math.ceil(ex.n_experiments - 1e-9)
+    with pytest.raises(ConfigurationError, match="pick"):
+        O.plan_design(draws, rig, pool, pick="largest")

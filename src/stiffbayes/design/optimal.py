@@ -71,6 +71,7 @@ __all__ = [
     "minimax_design",
     "bisect_n",
     "design_limit",
+    "exact_design",
     "plan_design",
 ]
 
@@ -94,6 +95,8 @@ class OptimalDesign:
     multipliers : (n,) λ_j (0 for joints without a target or with a slack constraint)
     rounds : column-generation rounds; restricted : size of the final restricted set
     status : the solver's status of the last restricted problem
+    counts : (K,) integer experiments per candidate of an exact design meeting the targets
+        (:func:`exact_design`), when :func:`plan_design` computed one; else None
     """
 
     n_experiments: float
@@ -109,6 +112,7 @@ class OptimalDesign:
     rounds: int
     restricted: int
     status: str
+    counts: np.ndarray | None = None
 
     def rounded(self, n: int | None = None) -> np.ndarray:
         """Efficient rounding (Pukelsheim & Rieder 1992) of the measure to ``n`` experiments
@@ -322,6 +326,106 @@ def optimal_design(info, precision, target_sd, *, joints=None, tol: float = 1e-6
     )
 
 
+def _ratios(p, f, counts, t2, idx):
+    """max_j var_j / t_j of the integer design ``counts`` (K,) (inf where singular)."""
+    m = p + np.einsum("k,kij->ij", counts.astype(np.float64), f)
+    try:
+        var = np.diag(np.linalg.inv(m))
+    except np.linalg.LinAlgError:
+        return math.inf
+    return float(np.max(var[idx] / t2[idx]))
+
+
+def _ratios_after(p, f, counts, t2, idx, cands, sign=1.0):
+    """max_j var_j / t_j after one experiment more (``sign`` = 1) or fewer (−1) on each of ``cands``."""
+    m = p + np.einsum("k,kij->ij", counts.astype(np.float64), f)
+    mm = m[None] + sign * f[cands]
+    try:
+        var = np.diagonal(np.linalg.inv(mm), axis1=1, axis2=2)
+    except np.linalg.LinAlgError:  # a singular trial: evaluate one by one
+        var = np.full((len(cands), m.shape[0]), np.inf)
+        for i, c in enumerate(cands):
+            try:
+                var[i] = np.diag(np.linalg.inv(mm[i]))
+            except np.linalg.LinAlgError:
+                pass
+    return np.max(var[:, idx] / t2[idx][None], axis=1)
+
+
+def exact_design(info, precision, target_sd, *, joints=None, design: OptimalDesign | None = None,
+                 max_extra: int = 50, exchanges: int = 40, pairs: bool = False) -> np.ndarray:
+    r"""An exact design: integer counts (K,) whose linearised variances meet every target.
+
+    The approximate optimum's measure u (:func:`optimal_design`) is rounded to
+    n = ⌈N*⌉ experiments (Pukelsheim–Rieder efficient rounding,
+    :meth:`OptimalDesign.rounded`); while a target is missed, the candidate of the pool
+    that lowers max_j Var_j / s_j² most is added (greedy repair); then exchange steps
+    (Fedorov-type, on the worst ratio ρ = max_j Var_j / s_j²): drop a unit whose removal
+    keeps ρ ≤ 1, else move one unit from the support to the pool candidate that lowers ρ
+    most, as long as ρ falls. ``pairs``: then also try every pair of units for one
+    replacement candidate that keeps ρ ≤ 1 (two-for-one; O(n²K) inversions, for limits
+    rather than for every planning step). The result meets the targets with
+    Σ counts ≥ ⌈N*⌉ (N* bounds every exact design from below); Σ counts − N* bounds the
+    integrality cost from above.
+    """
+    f = np.asarray(info, dtype=np.float64)
+    k, n = f.shape[0], f.shape[1]
+    p = 0.5 * (np.asarray(precision, dtype=np.float64) + np.asarray(precision, dtype=np.float64).T)
+    t2 = _targets(n, target_sd, joints)
+    idx = np.flatnonzero(np.isfinite(t2))
+    d = optimal_design(f, p, target_sd, joints=joints) if design is None else design
+    counts = d.rounded()
+    if idx.size == 0 or d.n_experiments <= 0:
+        return counts
+    rho = _ratios(p, f, counts, t2, idx)
+    every = np.arange(k)
+    extra = 0
+    while rho > 1.0 + 1e-9 and extra < max_extra:  # greedy repair over the whole pool
+        r = _ratios_after(p, f, counts, t2, idx, every)
+        c = int(np.argmin(r))
+        counts[c] += 1
+        rho, extra = float(r[c]), extra + 1
+    for _ in range(exchanges):
+        sup = np.flatnonzero(counts > 0)
+        if sup.size == 0:
+            break
+        r_drop = _ratios_after(p, f, counts, t2, idx, sup, sign=-1.0)
+        if np.min(r_drop) <= 1.0 + 1e-9:  # a unit to spare: drop the one that costs least
+            c = int(sup[np.argmin(r_drop)])
+            counts[c] -= 1
+            rho = float(np.min(r_drop))
+            continue
+        # exchange: remove the unit whose loss hurts least, add the best pool candidate
+        c_out = int(sup[np.argmin(r_drop)])
+        counts[c_out] -= 1
+        r_add = _ratios_after(p, f, counts, t2, idx, every)
+        r_add[c_out] = np.inf
+        c_in = int(np.argmin(r_add))
+        if r_add[c_in] < rho - 1e-12:
+            counts[c_in] += 1
+            rho = float(r_add[c_in])
+        else:
+            counts[c_out] += 1
+            break
+    improved = pairs
+    while improved:
+        improved = False
+        units = np.repeat(np.flatnonzero(counts), counts[counts > 0])
+        for a in range(units.size):
+            for b in range(a + 1, units.size):
+                trial = counts.copy()
+                trial[units[a]] -= 1
+                trial[units[b]] -= 1
+                r = _ratios_after(p, f, trial, t2, idx, every)
+                if r.min() <= 1.0 + 1e-9:
+                    trial[int(np.argmin(r))] += 1
+                    counts, improved = trial, True
+                    break
+            if improved:
+                break
+    return counts
+
+
 def minimax_design(info, precision, n_experiments: float, *, joints=None, target_sd=1.0):
     r"""At fixed N: min over design measures w of max_j [(P + N Σ_c w_c F_c)⁻¹]_jj / s_j².
 
@@ -397,8 +501,14 @@ def design_limit(rig, q, log_k, prior, *, target: float = 0.10, prob: float = 0.
     return optimal_design(f, p, target_log_sd(target, prob), joints=joints)
 
 
+#: how :func:`plan_design` chooses the next experiment (``support[0]``): "exact" (default) —
+#: of the exact design's candidates (:func:`exact_design`), the one that lowers the worst
+#: joint's Var_j / s_j² most now; "weight" — the largest weight of the approximate design
+PLAN_PICK = "exact"
+
+
 def plan_design(draws, rig, q, *, target: float = 0.10, prob: float = 0.95, joints=None, n_draws: int = 64, seed: int = 0,
-                h=None) -> tuple[OptimalDesign, np.ndarray]:
+                h=None, pick: str | None = None) -> tuple[OptimalDesign, np.ndarray]:
     r"""The plan for the experiments still needed under the current posterior.
 
     ``draws`` (S, n) log-k draws: P = Cov(draws)⁻¹, F_c averaged over a random subset
@@ -407,9 +517,21 @@ def plan_design(draws, rig, q, *, target: float = 0.10, prob: float = 0.95, join
     wider than their sd implies (a skewed or heavy-tailed marginal):
     s_j = s · min(1, sd_j / (asinh(h_j) / z)). ``h``: the pool's whitened design
     matrices (K, M, n), if already computed. Returns (design, (K, n, n) information).
+
+    ``pick`` (default :data:`PLAN_PICK`) orders ``design.support`` so that its first entry
+    is the next experiment. "weight": the largest u_c. "exact": the approximate measure
+    has more support points than experiments when N* is small (≈ 11 points for N* ≈ 5-8
+    on the demo rig), so taking the largest weight step by step rounds it badly; the
+    exact design (rounded, repaired, exchanged: :func:`exact_design`, kept in
+    ``design.counts``) is the plan, and of its candidates the one that lowers
+    ρ = max_j Var_j / s_j² most is measured first — the joint furthest from its width
+    gets its information early, while the posterior it is planned under is still wide.
     """
     from statistics import NormalDist  # the stdlib's: scipy.stats costs ~0.5 s of import
 
+    pick = PLAN_PICK if pick is None else pick
+    if pick not in ("exact", "weight"):
+        raise ConfigurationError(f"argument 'pick': expected 'exact' or 'weight', got {pick!r}")
     n = rig.robot.n_joints
     d = np.asarray(draws, dtype=np.float64)
     if d.ndim != 2 or d.shape[1] != n or d.shape[0] < 2:
@@ -425,4 +547,15 @@ def plan_design(draws, rig, q, *, target: float = 0.10, prob: float = 0.95, join
     lo, med, hi = np.quantile(k, [(1 - prob) / 2, 0.5, (1 + prob) / 2], axis=0)
     sd_emp = np.arcsinh((hi - lo) / (2 * med)) / z
     s = target_log_sd(target, prob) * np.minimum(1.0, np.sqrt(np.diag(cov)) / np.maximum(sd_emp, 1e-300))
-    return optimal_design(f, p, s, joints=joints), f
+    des = optimal_design(f, p, s, joints=joints)
+    if pick == "exact" and des.support.size:
+        counts = exact_design(f, p, s, joints=joints, design=des)
+        cands = np.flatnonzero(counts)
+        if cands.size:
+            t2 = _targets(n, s, joints)
+            idx = np.flatnonzero(np.isfinite(t2))
+            r = _ratios_after(p, f, np.zeros_like(counts), t2, idx, cands)
+            first = int(cands[np.argmin(r)])
+            des = dataclasses.replace(des, support=np.concatenate([[first], des.support[des.support != first]]).astype(des.support.dtype),
+                                      counts=counts)
+    return des, f
