@@ -223,6 +223,9 @@ def summarise(rows, limits, args) -> dict:
             "median_wall_s": float(np.median([r["wall_s"] for r in rs])),
             "median_time_to_target_s": _median_censored([r.get("time_to_target_s") for r in rs], None),
             "median_time_to_target_h": _median_censored([r.get("time_to_target_s") for r in rs], None) / 3600.0,
+            # a campaign that never reached the target took at least its whole clock: a lower bound
+            "median_time_to_target_lower_bound_s": float(np.median([r["time_to_target_s"] if r.get("time_to_target_s") is not None
+                                                                     else r.get("clock_s", math.inf) for r in rs])),
         }
     return out
 
@@ -341,8 +344,13 @@ def main(argv=None) -> int:
         for f in args.merge.split(","):
             d = json.loads(Path(f).read_text())
             rows += d["rows"]
-            limits += [lim for v in d["rigs"].values() for lim in v["limits"]]
-            rig_names += [k for k in d["rigs"] if k not in rig_names]
+            if "rigs" in d:
+                limits += [lim for v in d["rigs"].values() for lim in v["limits"]]
+            else:  # a design_benchmark.partial.json of a run still going (or stopped)
+                limits += d["limits"]
+            for r in d["rows"]:
+                if r["rig"] not in rig_names:
+                    rig_names.append(r["rig"])
         args.replicates = len({(r["rig"], r["replicate"]) for r in limits})
         args.out.mkdir(parents=True, exist_ok=True)
         return report(rows, limits, rig_names, args, time.perf_counter())
@@ -395,13 +403,17 @@ def report(rows, limits, rig_names, args, t0) -> int:
         t_base = summary.get("adaptive-A", {}).get("median_time_to_target_s")
         for name, sm in summary.items():
             if name.startswith("batched") and t_base is not None:
-                t_rnd = summary.get("random", {}).get("median_time_to_target_s")
-                checks[f"{name}_time_over_adaptive-A"] = _ratio(sm["median_time_to_target_s"], t_base)
-                checks[f"{name}_time_over_random"] = _ratio(sm["median_time_to_target_s"], t_rnd)
-                checks[f"{name}_experiments_over_adaptive-A"] = _ratio(sm["median_experiments_to_target"], base)
-                checks[f"{name}_meets_time_targets"] = bool((_ratio(sm["median_time_to_target_s"], t_base) or math.inf) <= 0.6
-                                                            and (t_rnd is None or (_ratio(sm["median_time_to_target_s"], t_rnd) or math.inf) <= 0.25)
-                                                            and (_ratio(sm["median_experiments_to_target"], base) or math.inf) <= 1.5)
+                # random's median is censored when half its campaigns miss the target: its lower
+                # bound (the clock at the end of the budget) gives an upper bound of the ratio
+                t_rnd = summary.get("random", {}).get("median_time_to_target_lower_bound_s")
+                r_base = _ratio(sm["median_time_to_target_s"], t_base)
+                r_rnd = _ratio(sm["median_time_to_target_s"], t_rnd)
+                r_n = _ratio(sm["median_experiments_to_target"], base)
+                checks[f"{name}_time_over_adaptive-A"] = r_base
+                checks[f"{name}_time_over_random_at_most"] = r_rnd
+                checks[f"{name}_experiments_over_adaptive-A"] = r_n
+                checks[f"{name}_meets_time_targets"] = bool(r_base is not None and r_base <= 0.6 and (t_rnd is None or (r_rnd is not None and r_rnd <= 0.25))
+                                                            and r_n is not None and r_n <= 1.5)
         per_rig[rig_name] = {"summary": summary, "checks": checks, "limits": ll, "rows": rr}
     doc = {
         "benchmark": "design_benchmark",
