@@ -269,3 +269,10 @@ def test_campaign_processes_on_three_robots_killed_and_resumed(pg, tmp_path, tmp
     assert res["total_kills"] >= 2 and res["total_reported_committed"] >= 3 * 9
     # several campaign processes on several robots wrote at once
     assert res["max_processes_alive_together"] == 3 and res["all_committing_together_s"] > 0
+
+
+def test_a_password_in_a_campaign_file_is_refused(tmp_path, capsys):
+    # credentials come from the URL given on the command line, PG* variables or .pgpass, never a config file
+    (tmp_path / "c.toml").write_text('store = "postgresql://lab:hunter2@127.0.0.1:1/fleet?serial=S"\n' + CONFIG)
+    code, out, err = _cli(["campaign", "run", "--config", tmp_path / "c.toml", "--no-progress"], capsys)
+    assert code == 2 and "no password in a campaign file" in err and "hunter2" not in err and err.count("\n") == 1

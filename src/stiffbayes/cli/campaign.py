@@ -17,6 +17,7 @@ from __future__ import annotations
 import time
 from pathlib import Path
 from typing import List, Optional
+from urllib.parse import urlsplit
 
 import typer
 
@@ -113,6 +114,8 @@ def run_cmd(
             cfg = dataclasses.replace(cfg, settings=cfg.settings.replace(**over))
         _dry_run(cfg, out=typer.echo)
         return
+    if store is None and isinstance(cfg.store, str) and urlsplit(cfg.store).password is not None:
+        raise ConfigurationError(f"{config}: key 'store': no password in a campaign file; give it in PGPASSWORD or ~/.pgpass")
     result = run_campaign(cfg, _store_location(store if store is not None else cfg.store), strategy=strategy, criterion=criterion, target=target, max_experiments=max_experiments, seed=seed,
                           armed=armed, progress=progress, out=_echo_err, allow_drivers=tuple(allow_driver or ()))
     _finish(result, cfg.settings.prob)
