@@ -273,3 +273,16 @@ def test_checks_of_the_exact_forward_model():
     # draws of a robot twice as stiff do not fit the readings
     lk_bad = lk + np.log(2.0)
     assert CK.model_checks(design, {"log_k": lk_bad}, _Config("normal", "exact"), prior=prior, **dataset_check_context(ds))["misfit"]
+
+
+def test_diagnose_of_overflowed_draws_is_empty_not_a_crash():
+    """A diverged fit's draws overflow (x = exp(-log k) = inf): the diagnosis has no regression to run."""
+    from stiffbayes.inference.checks import diagnose
+
+    rng = np.random.default_rng(0)
+    r, g = rng.standard_normal(40), rng.standard_normal((40, 6))
+    exp = np.repeat(np.arange(20), 2)
+    covs = [("load", rng.standard_normal(20), None)]
+    assert diagnose(r, g, np.ones(40), exp, covs) != []  # finite: a result
+    g[3, 2] = np.inf
+    assert diagnose(r, g, np.ones(40), exp, covs) == []

@@ -199,6 +199,9 @@ def diagnose(r, g, mu_over_sigma, experiment, covariates, *, alpha: float = ALPH
     m = r.size
     if m == 0:  # no reading kept (e.g. one experiment): nothing to diagnose
         return []
+    g = np.asarray(g, np.float64)
+    if not (np.all(np.isfinite(r)) and np.all(np.isfinite(g)) and np.all(np.isfinite(mu_over_sigma))):
+        return []  # draws that overflowed (a diverged fit): no regression to run; the PPC says the rest
     basis = np.column_stack([g[:, np.any(g != 0, axis=0)], np.ones(m)])
     q, sv, _ = np.linalg.svd(basis, full_matrices=False)
     q = q[:, sv > 1e-10 * sv.max()]
