@@ -206,7 +206,11 @@ def confirm_armed(rig, hw: HardwareConfig, confirm: Callable[[str], bool] | None
            f"every point above z = {env.table_z + env.clearance:g} m. Keep clear of the workspace and keep a hand on the "
            "emergency stop.")
     if hw.sensors:  # the devices it opens (a store's, on resume)
-        msg += " Serial sensors: " + ", ".join(f"{nm} on {t.get('port')}" for nm, t in hw.sensors.items()) + "."
+        def where(t):  # a serial port, or a network instrument's address, and its driver when not the serial one
+            at = t.get("port") or t.get("server") or t.get("host") or "?"
+            return f"{at} (driver {t['driver']!r})" if "driver" in t else str(at)
+
+        msg += " Sensors: " + ", ".join(f"{nm} on {where(t)}" for nm, t in hw.sensors.items()) + "."
     if hw.force_rig is not None:  # what arming will also start, with the keys it is given (a store's, on resume)
         kw = ", ".join(f"{k}={v!r}" for k, v in hw.force_rig.items() if k != "driver")
         msg += f" Loads are applied by the force rig driver {hw.force_rig['driver']!r} ({kw or 'no keys'})."
