@@ -118,3 +118,35 @@ def test_fleet_command_errors_are_one_line(tmp_path, capsys):
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and what in err[0], err
     assert not (tmp_path / "p.nc").exists() and not (tmp_path / "p.toml").exists()
+
+
+def test_records_from_a_fleet_store_match_the_sqlite_ones(sim_fleet):
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from pg_cluster import PgCluster, PgClusterError
+
+    from stiffbayes.fleet.import_sqlite import import_sqlite
+    from stiffbayes.fleet.population import load_records
+    from stiffbayes.fleet.store_pg import RobotIdentity, locate
+
+    try:
+        pg = PgCluster().start()
+    except PgClusterError as exc:
+        pytest.fail(str(exc))
+    try:
+        url = pg.create_database("fleet_population")
+        lite = load_records(sim_fleet / "sim", model="ur5")
+        for r in lite:
+            import_sqlite(Path(r.source), locate(url), robot=RobotIdentity(r.robot_id, "ur5"))
+        pgr = load_records(url, model="ur5")
+    finally:
+        pg.stop()
+    assert sorted(r.robot_id for r in pgr) == sorted(r.robot_id for r in lite)
+    key = {(r.robot_id, round(float(r.log_k_mean[0]), 12)): r for r in lite}
+    for r in pgr:
+        twin = key[(r.robot_id, round(float(r.log_k_mean[0]), 12))]
+        np.testing.assert_array_equal(r.log_k_mean, twin.log_k_mean)
+        np.testing.assert_array_equal(r.prior_sd, twin.prior_sd)
+        assert r.model == "ur5" and "campaign" in r.source and r.time > 2000
