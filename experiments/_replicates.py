@@ -45,6 +45,8 @@ from typing import Any
 
 #: flags XLA:CPU reads at start-up: one intra-op thread, no Eigen thread pool
 XLA_ONE_THREAD = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+#: Dask settings of the local workers: no statistical profiler, a slower memory monitor
+WORKER_CONFIG = {"distributed.worker.profile.enabled": False, "distributed.worker.memory.monitor-interval": "1s"}
 #: the BLAS / OpenMP libraries NumPy and SciPy may load
 _THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "BLIS_NUM_THREADS",
                 "VECLIB_MAXIMUM_THREADS", "NUMEXPR_NUM_THREADS")
@@ -110,6 +112,12 @@ def _setup_worker() -> str:
     if not jax.config.jax_enable_x64:
         raise RuntimeError("float64 is off in a replicate worker")
     return os.environ.get("XLA_FLAGS", "")
+
+
+def _warm_worker() -> None:
+    """Import what every study's replicates use, while the parent is still preparing them."""
+    _setup_worker()
+    import stiffbayes.inference.fits  # noqa: F401 - JAX, numpyro, ArviZ: seconds of import
 
 
 def _run_chunk(fn, chunk):
@@ -203,11 +211,17 @@ def _client(scheduler: str | None, workers: int | None):
     if scheduler is not None:
         client = Client(scheduler, set_as_default=False)
         return client, None
+    import dask
+
     n = workers or _available_cores()
     # the scheduler always serves HTTP (health, metrics; the dashboard when bokeh is there):
     # on the loopback interface at a free port, like the scheduler and workers themselves
-    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
-                           dashboard_address="127.0.0.1:0", env=worker_environment(), silence_logs=40)
+    # A worker's statistical profiler samples the running task's stack every 10 ms under
+    # the GIL; on a loaded machine those wake-ups cost the replicates dearly: off (the
+    # nannies hand this configuration to their workers).
+    with dask.config.set(WORKER_CONFIG):
+        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
+                               dashboard_address="127.0.0.1:0", env=worker_environment(), silence_logs=40)
     return Client(cluster, set_as_default=False), cluster
 
 
@@ -299,7 +313,11 @@ def session(opts: dict | None = None):
         return
     client, cluster = _client(opts.get("scheduler"), opts.get("workers"))
     try:
+        # the workers import while this process sets the study up (not waited for)
+        warm = [client.submit(_Shipped(_warm_worker), workers=[w], pure=False, key=f"warm-{uuid.uuid4().hex[:8]}")
+                for w in client.scheduler_info().get("workers", {})]
         yield {"client": client}
+        del warm
     finally:
         client.close()
         if cluster is not None:

@@ -70,6 +70,11 @@ def test_results_come_back_in_index_order_from_both_workers(cluster):
     assert [v for v, _ in out] == [i * i for i in range(6)]
     pids = {p for _, p in out}
     assert len(pids) == 2 and os.getpid() not in pids  # two worker processes did the work
+    for per in (1, 2):  # contiguous chunks of indices per task: the same list whatever the chunking
+        again = R.map_replicates(functools.partial(_slow_square, n=6), range(6), chunks_per_worker=per, **cluster)
+        assert [v for v, _ in again] == [v for v, _ in out]
+    assert R._chunks(list(range(10)), 2, 2) == [[0, 1], [2, 3, 4], [5, 6, 7], [8, 9]]
+    assert R._chunks([4], 2, 4) == [[4]]
     assert R.map_replicates(_slow_square, [3, 0, 2], serial=True) == [(9, os.getpid()), (0, os.getpid()), (4, os.getpid())]
 
 
