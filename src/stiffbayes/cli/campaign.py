@@ -89,7 +89,7 @@ def run_cmd(
     config: Path = typer.Option(..., "--config", help="campaign TOML (rig, [campaign], [simulation], store) or a rig TOML"),
     store: Optional[str] = typer.Option(None, "--store", help="store file, or a fleet store URL postgresql://...?serial=SN "
                                         "(default: the config's 'store')"),
-    strategy: Optional[str] = typer.Option(None, "--strategy", help="adaptive | random | offline | thesis | oracle"),
+    strategy: Optional[str] = typer.Option(None, "--strategy", help="adaptive | random | offline | thesis | oracle | plan | batched"),
     criterion: Optional[str] = typer.Option(None, "--criterion", help="A | D | worst | eig | task"),
     target: Optional[float] = typer.Option(None, "--target", help="relative half-width to reach (0.10 = ±10 %)"),
     max_experiments: Optional[int] = typer.Option(None, "--max-experiments", help="budget of measured experiments"),
