@@ -15,8 +15,9 @@ records:
 - for the effects a model of :mod:`stiffbayes.inference.models` represents (``hd`` for
   the harmonic drive, ``links`` for link compliance, the ``loads`` / ``drift`` /
   ``fixture`` nuisance terms for load errors, drift and fixture errors): the matching
-  model's fit, its coverage, and which of the two PSIS-LOO prefers
-  (:func:`stiffbayes.inference.compare.compare_models`).
+  model's fit (Laplace) and its coverage, and which of the two PSIS-LOO prefers, judged
+  as ``fit --compare`` does (:func:`stiffbayes.inference.compare.compare_models`:
+  importance-resampled Laplace fits, the simplest model within ``TIE_SE`` dse of the best).
 
 ``--curve`` adds the detection power against effect size for the harmonic drive and the
 links (the effect's departure from vjm scaled by 0.25 ... 2).
@@ -132,16 +133,24 @@ def replicate(i: int, effect: str, scale: float = 1.0, sigma_scale: float = 1.0,
         post = fit(ds, method="laplace", model=model, nuisance=nuisance, num_chains=1, num_samples=2000, seed=i, progress=False)
         out["matching"] = {"model": model, "nuisance": list(nuisance), **_summary(post, k), "wall_s": time.perf_counter() - t0,
                            "misfit": bool(post.checks["misfit"]) if post.checks else None}
+        # which one PSIS-LOO prefers, judged as `fit --compare` judges it (inference.compare):
+        # importance-resampled Laplace fits of both, the simplest within TIE_SE dse of the best
+        import warnings
+
         import arviz as az
 
-        cmp = az.compare({"vjm": vjm.idata, "matching": post.idata}, ic="loo")
-        best = str(cmp.index[0])
-        # the preferred model: the simplest within two standard errors of the best (inference.compare.TIE_SE)
         from stiffbayes.inference.compare import TIE_SE
 
-        dse = float(cmp.loc["vjm", "dse"]) if best == "matching" else 0.0
-        diff = float(cmp.loc["vjm", "elpd_diff"]) if best == "matching" else 0.0
+        fits = {"vjm": fit(ds, method="laplace", num_chains=1, num_samples=2000, seed=i, progress=False, importance=True),
+                "matching": fit(ds, method="laplace", model=model, nuisance=nuisance, num_chains=1, num_samples=2000, seed=i,
+                                progress=False, importance=True)}
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            cmp = az.compare({nm: p.idata for nm, p in fits.items()}, ic="loo")
+        best = str(cmp.index[0])
+        diff, dse = float(cmp.loc["vjm", "elpd_diff"]), float(cmp.loc["vjm", "dse"])
         out["prefers_matching"] = bool(best == "matching" and diff > TIE_SE * dse)
+        out["elpd_diff_vjm"] = diff if best == "matching" else -float(cmp.loc["matching", "elpd_diff"])
     return out
 
 
