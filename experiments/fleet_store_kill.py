@@ -187,6 +187,7 @@ def run_fleet_kill(base_url: str, *, robots: int = 12, kills: int = 2, n_exp: in
                     s["pending_kill"] = time.monotonic() + s["delays"][s["kills"]]
                 elif time.monotonic() >= s["pending_kill"]:
                     p.proc.send_signal(signal.SIGKILL)
+                    p.proc.wait()  # reaped before the next look, so one process is killed once
                     s["kills"] += 1
                     s["pending_kill"] = None
         alive_max = max(alive_max, alive)
@@ -223,7 +224,7 @@ def run_fleet_kill(base_url: str, *, robots: int = 12, kills: int = 2, n_exp: in
             if ok != ["ok"]:
                 problems.append(f"{serial}: integrity {ok}")
             times = [c[5] for c in reported]
-            per_robot[serial] = {"kills": s["kills"], "processes": len(s["runs"]), "reported_committed": len(reported),
+            per_robot[serial] = {"kills": sum(q.proc.returncode == -signal.SIGKILL for q in s["runs"]), "processes": len(s["runs"]), "reported_committed": len(reported),
                                  "stored_readings": int(len(reads)), "measured": len(measured), "failed_interrupted": int(len(failed)),
                                  "lost": len(lost), "changed": len(changed), "duplicated": dup,
                                  "first_commit_s": (min(times) - t0) if times else None, "last_commit_s": (max(times) - t0) if times else None}
