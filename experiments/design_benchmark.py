@@ -54,15 +54,16 @@ counts as +inf in the median), and the final log-k RMSE against the truth.
 
 Targets: median(adaptive) ≤ 0.5 × median(random) and ≤ 1.2 × median(oracle).
 
-Writes ``experiments/results/design_benchmark.json`` and ``design_benchmark.png`` (one
+Writes ``experiments/results/design_benchmark.json`` (``--tag T``: ``design_benchmark_T.json``) and the ``.png`` (one
 row of panels per rig).
 
     python experiments/design_benchmark.py --replicates 20 --rigs demo,examples/rig_ur10_pose.toml \
         --strategies adaptive-A,oracle,adaptive-worst_rel,plan
 
     # wall time (issue 14): the demo rig and the thesis's wire-potentiometer rig, 60 s load change
-    python experiments/design_benchmark.py --replicates 20 --rigs demo,examples/rig.toml \
-        --strategies adaptive-A,batched-A,random,thesis,oracle --load-change-s 60
+    # (writes design_benchmark_time.json / .png; split a run with --rep-start, join with --merge)
+    python experiments/design_benchmark.py --replicates 20 --rigs demo,examples/rig.toml --no-limit --tag time \
+        --strategies adaptive-A,batched-plan,random,thesis,oracle --load-change-s 60
 
 ``--time-demo`` instead times ``stiffbayes demo`` (a fresh process, compilation
 included; target: under 3 minutes on the 2-core CPU) and writes
@@ -86,6 +87,7 @@ import numpy as np
 import stiffbayes  # noqa: F401  (float64)
 from stiffbayes.campaign import loop as C
 from stiffbayes.campaign.rig import load_rig, rig_from_dict
+from stiffbayes.errors import SafetyError
 from stiffbayes.inference.priors import Prior
 
 STRATEGIES = {
@@ -119,7 +121,14 @@ def run_one(rig, prior, name: str, rep: int, args, workdir: Path) -> dict:
     store = workdir / f"{name}-{rep}.db"
     t0 = time.perf_counter()
     backends = clocked(make_backends(cfg, C.home_pose(rig.robot, rig.envelope, settings.home)), rig)
-    res = C.run_campaign(cfg, store, progress=False, backends=backends)
+    try:
+        res = C.run_campaign(cfg, store, progress=False, backends=backends)
+    except SafetyError as err:  # e.g. a fixed protocol whose poses the rig's envelope refuses 20 times in a row
+        return {"rig": rig.name, "strategy": name, "replicate": rep, "experiments_to_target": None, "time_to_target_s": None,
+                "clock_s": float(backends.robot.clock_s), "done_s": list(backends.robot.loaded_at_s), "covered": [], "n_experiments": None,
+                "n_refused": None, "rmse_log_k": math.nan, "final_max_halfwidth": math.inf, "experiments_to_target_joints_2_to_n": None,
+                "history_n": [0], "history_max_halfwidth": [math.inf], "history": [[math.inf] * rig.robot.n_joints], "k_true": sim["k_true"],
+                "wall_s": time.perf_counter() - t0, "stopped": " ".join(str(err).split())}
     wall = time.perf_counter() - t0
     clock = backends.robot
     for suffix in ("", "-wal", "-shm"):
@@ -218,8 +227,8 @@ def summarise(rows, limits, args) -> dict:
             "coverage": float(np.mean(cov)) if cov else None,
             "coverage_band_95": list(band),
             "coverage_inside_band": None if not cov else bool(band[0] <= np.mean(cov) <= band[1]),
-            "median_rmse_log_k": float(np.median([r["rmse_log_k"] for r in rs])),
-            "mean_rmse_log_k": float(np.mean([r["rmse_log_k"] for r in rs])),
+            "median_rmse_log_k": float(np.nanmedian([r["rmse_log_k"] for r in rs])),
+            "mean_rmse_log_k": float(np.nanmean([r["rmse_log_k"] for r in rs])),
             "median_wall_s": float(np.median([r["wall_s"] for r in rs])),
             "median_time_to_target_s": _median_censored([r.get("time_to_target_s") for r in rs], None),
             "median_time_to_target_h": _median_censored([r.get("time_to_target_s") for r in rs], None) / 3600.0,
@@ -333,6 +342,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--load-change-s", type=float, default=60.0, help="the rigs' load change time [s] (their [cost] table otherwise)")
     ap.add_argument("--batch-size", type=int, default=8, help="poses per load batch of the batched strategies")
+    ap.add_argument("--tag", default="", help="write design_benchmark_TAG.json/.png (e.g. 'time'), keeping the other results")
     ap.add_argument("--no-limit", action="store_true", help="skip the limit N* (the optimal design at the true k) per replicate")
     ap.add_argument("--out", type=Path, default=RESULTS)
     ap.add_argument("--time-demo", action="store_true", help="only time `stiffbayes demo` (writes demo_timing.json)")
@@ -426,8 +436,9 @@ def report(rows, limits, rig_names, args, t0) -> int:
     }
     first = next(iter(per_rig.values()))
     doc["summary"], doc["checks"], doc["rig"] = first["summary"], first["checks"], next(iter(per_rig))
-    (args.out / "design_benchmark.json").write_text(json.dumps(doc, indent=1))
-    figure(per_rig, args, args.out / "design_benchmark.png")
+    stem = "design_benchmark" + (f"_{args.tag}" if args.tag else "")
+    (args.out / f"{stem}.json").write_text(json.dumps(doc, indent=1))
+    figure(per_rig, args, args.out / f"{stem}.png")
     (args.out / "design_benchmark.partial.json").unlink(missing_ok=True)
     for rig_name, pr in per_rig.items():
         print(f"\n{rig_name}: limit N* median {pr['checks']['median_limit']:.2f} (duality gap median {pr['checks']['median_limit_gap']:.1e})")
@@ -438,7 +449,7 @@ def report(rows, limits, rig_names, args, t0) -> int:
                   f"{sm['median_ratio_to_limit'] if sm['median_ratio_to_limit'] is not None else math.nan:>8.2f} {sm['median_time_to_target_h']:>9.3f} "
                   f"{sm['coverage']:>9.3f} {b[0]:>6.3f}-{b[1]:.3f} {sm['median_rmse_log_k']:>12.4f}")
         print("checks: " + ", ".join(f"{k} = {v:.3g}" if isinstance(v, float) else f"{k} = {v}" for k, v in pr["checks"].items() if "time" in k or "experiments_over" in k))
-    print(f"wrote {args.out / 'design_benchmark.json'} and {args.out / 'design_benchmark.png'}")
+    print(f"wrote {args.out / (stem + '.json')} and {args.out / (stem + '.png')}")
     return 0
 
 
