@@ -153,6 +153,7 @@ sigma_min = 0.05
 """
 
 
+@pytest.mark.slow  # two CLI subprocesses (each compiles unless the cache is warm)
 def test_sigkill_inside_a_batch_then_resume_loses_nothing(tmp_path, tmp_path_factory):
     from test_campaign_kill import _kill_after, _measured_readings, cache_env, cli_command
 
