@@ -5,7 +5,9 @@ Each call builds the pool's design matrices, averages the information over 64 po
 draws, solves the optimal approximate design (column generation + Clarabel, certified
 by its duality gap) and returns the plan. Timed after one warm-up call (compilation
 excluded), for a prior-wide posterior (sd 0.5 on log k, the first step) and a narrow
-one (sd 0.08, mid-campaign). Target: ≤ 2 s on the 2-core CPU.
+one (sd 0.08, mid-campaign), with each next-experiment rule
+(:data:`stiffbayes.design.optimal.PLAN_PICK`: "exact" rounds the measure to an exact
+design first, "weight" takes the largest weight). Target: ≤ 2 s on the 2-core CPU.
 
     python experiments/plan_timing.py      # writes experiments/results/plan_timing.json
 """
@@ -24,6 +26,7 @@ import numpy as np
 import stiffbayes  # noqa: F401  (float64)
 from stiffbayes.campaign.rig import load_rig
 from stiffbayes.campaign.routes import candidate_pool, home_pose
+from stiffbayes.design import optimal
 from stiffbayes.design.proposals import next_experiment
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -39,17 +42,21 @@ def main(repeats: int = 5) -> int:
                                          "loadavg_start": list(os.getloadavg())}, "cases": {}}
     for name, sd in (("prior_sd_0.5", 0.5), ("posterior_sd_0.08", 0.08)):
         draws = lk + sd * rng.standard_normal((1000, lk.size))
-        next_experiment(draws, rig, candidates=pool, plan=True, refine=False, n_draws=64)  # warm-up (compilation)
-        walls, props = [], []
-        for r in range(repeats):
-            t0 = time.perf_counter()
-            props.append(next_experiment(draws, rig, candidates=pool, plan=True, refine=False, n_draws=64, seed=r))
-            walls.append(time.perf_counter() - t0)
-        p = props[-1]
-        out["cases"][name] = {"wall_s": walls, "median_wall_s": float(np.median(walls)), "n_remaining": p.plan_n_remaining,
-                              "duality_gap": p.plan_gap, "support": len(p.plan_weights)}
-        print(f"{name}: median {np.median(walls):.2f} s (min {min(walls):.2f}, max {max(walls):.2f}); plan N* = {p.plan_n_remaining:.2f}, "
-              f"gap {p.plan_gap:.1e}, {len(p.plan_weights)} support points", flush=True)
+        for pick in ("exact", "weight"):
+            optimal.PLAN_PICK = pick
+            next_experiment(draws, rig, candidates=pool, plan=True, refine=False, n_draws=64)  # warm-up (compilation)
+            walls, props = [], []
+            for r in range(repeats):
+                t0 = time.perf_counter()
+                props.append(next_experiment(draws, rig, candidates=pool, plan=True, refine=False, n_draws=64, seed=r))
+                walls.append(time.perf_counter() - t0)
+            p = props[-1]
+            key = name if pick == "exact" else f"{name}_pick_weight"
+            out["cases"][key] = {"pick": pick, "wall_s": walls, "median_wall_s": float(np.median(walls)), "n_remaining": p.plan_n_remaining,
+                                 "duality_gap": p.plan_gap, "support": len(p.plan_weights), "loadavg": list(os.getloadavg())}
+            print(f"{name} pick={pick}: median {np.median(walls):.2f} s (min {min(walls):.2f}, max {max(walls):.2f}); plan N* = "
+                  f"{p.plan_n_remaining:.2f}, gap {p.plan_gap:.1e}, {len(p.plan_weights)} support points", flush=True)
+    optimal.PLAN_PICK = "exact"
     out["machine"]["loadavg_end"] = list(os.getloadavg())
     out["within_target"] = all(c["median_wall_s"] <= 2.0 for c in out["cases"].values())
     path = ROOT / "experiments" / "results" / "plan_timing.json"
