@@ -198,6 +198,13 @@ def test_marginal_likelihood_is_the_dense_gaussian(ur5):
         np.testing.assert_allclose(dense_covariance(design, log_k, sig), cov, rtol=1e-10, atol=1e-30)
         # the load error correlates readings of one experiment, across sensors
         assert abs(cov[0, 3]) > 1e-3 * np.sqrt(cov[0, 0] * cov[3, 3])
+    # far out (k 400x too soft, the load term dominating Σ by ~1e5) the density stays exact
+    # and finite: the textbook Woodbury difference cancels there (an optimiser's NaN)
+    log_k = np.log(np.asarray(ur5.nominal_stiffness)) - 6.0
+    y, mean, cov = _dense_oracle(ur5, ds, log_k)
+    oracle = stats.multivariate_normal(mean, cov).logpdf(y)
+    assert abs(_loglik(design, prior, log_k) - oracle) < 1e-6 * abs(oracle)
+    assert np.isfinite(_loglik(design, prior, log_k - 12.0))
 
 
 def test_without_wrench_sd_it_is_todays_model_exactly(ur5):
@@ -248,3 +255,98 @@ def test_monte_carlo_of_the_load_error_gives_the_covariance(ur5):
     se = np.sqrt((np.outer(d, d) + load_part**2) / n)
     assert np.all(np.abs(emp - load_part) <= 5 * se + 1e-30)
     assert np.all(d[arr.experiment == 0] > 0) and np.all(d[arr.experiment == 1] == 0)  # experiment 1's load is nominal
+
+
+# ------------------------------------------------------------------- the fits
+K_TRUE = np.array([1.3e5, 9.0e4, 6.0e4, 1.6e4, 1.2e4, 1.0e4])
+
+
+def _pull_data(robot, seed, e=24, measured=True, loss=0.05, sd=SD, sigma=1e-5):
+    """Linear-model readings of ``e`` 100 N pulls whose true force is nominal × (1 − λ),
+    λ ~ U(0, loss); the table holds the meter's reading (true + N(0, sd²)) and sd, or the
+    nominal wrench. Same readings for the same seed either way."""
+    from stiffbayes.mechanics.loads import wrench_base
+    from stiffbayes.mechanics.sensors import design_matrix
+
+    rng = np.random.default_rng(seed)
+    q = rng.uniform(-2.2, 2.2, (e, 6))
+    dirs = rng.standard_normal((e, 3))
+    w_nom = np.array([np.asarray(wrench_base(robot, ForcePull(100.0, d / np.linalg.norm(d), [0.2, 0.1, 0.0]), qi))
+                      for d, qi in zip(dirs, q)])
+    w_true = w_nom * (1.0 - rng.uniform(0.0, loss, (e, 1)))
+    tracker = PointTracker([0.1, 0.0, 0.05], sigma)
+    y = np.asarray(design_matrix(robot, tracker, q, w_true)) @ (1.0 / K_TRUE) + sigma * rng.standard_normal((e, 3))
+    w_meas = w_true + sd * rng.standard_normal((e, 6))
+    if measured:
+        return make_dataset(robot, {"pt": tracker}, q, w_meas, {"pt": y}, wrench_sd=np.tile(sd, (e, 1)))
+    return make_dataset(robot, {"pt": tracker}, q, w_nom, {"pt": y})
+
+
+def _z(samples):
+    lk = np.asarray(samples["log_k"]).reshape(-1, 6)
+    return (lk.mean(0) - np.log(K_TRUE)) / lk.std(0), lk
+
+
+def test_nuts_laplace_and_emcee_share_the_measured_load_posterior(ur5):
+    from scipy import stats
+
+    from stiffbayes.inference.fits import sample_design
+    from stiffbayes.inference.model import design_from_dataset
+    from stiffbayes.inference.potential import _Config, _model_info
+    from stiffbayes.inference.priors import prior_from_meta
+
+    ds = _pull_data(ur5, seed=3, e=40)  # every fit of this file pads to 128 rows: one compilation each
+    prior = prior_from_meta(ds.meta)
+    design = design_from_dataset(ds, prior)
+    # emcee's (and NUTS's) target: the shared potential = prior + the dense Gaussian oracle
+    tools = _model_info(design, prior, _Config())
+    log_k = np.log(K_TRUE) + 0.05
+    y, mean, cov = _dense_oracle(ur5, ds, log_k)
+    logp = float(tools["logp_batch"](tools["ravel"]({"log_k": log_k})[None], design, prior)[0])
+    oracle = stats.multivariate_normal(mean, cov).logpdf(y) + stats.norm(prior.log_k_mean, prior.log_k_sd).logpdf(log_k).sum()
+    assert abs(logp - oracle) < 1e-8 * abs(oracle)
+    lap, _, _ = sample_design(design, prior, method="laplace", num_chains=1, num_samples=4000, seed=1)
+    nuts, _, _ = sample_design(design, prior, method="nuts", num_chains=2, num_samples=300, num_warmup=200, seed=1)
+    (_, a), (_, b) = _z(lap), _z(nuts)
+    sd = a.std(0)
+    assert np.all(np.abs(a.mean(0) - b.mean(0)) < 0.25 * sd)
+    np.testing.assert_allclose(b.std(0), sd, rtol=0.2)
+
+
+def test_laplace_update_keeps_the_measured_loads(ur5):
+    from stiffbayes.data.table import Dataset
+    from stiffbayes.inference.laplace import laplace_start, laplace_update
+
+    ds = _pull_data(ur5, seed=5, e=40)
+    f = ds.frame
+    first = Dataset(frame=f[f.experiment < 36].reset_index(drop=True), meta=ds.meta)
+    second = Dataset(frame=f[f.experiment >= 36].reset_index(drop=True), meta=ds.meta)
+    whole = laplace_start(ds, num_draws=4000)
+    stepped = laplace_update(laplace_start(first, num_draws=4000), second)
+    assert stepped.design.load_noise is not None
+    np.testing.assert_allclose(np.asarray(stepped.u_map), np.asarray(whole.u_map), atol=1e-6)
+    # a nominal update after measured loads: sd 0 there, still the EIV layout
+    nominal = _pull_data(ur5, seed=6, e=2, measured=False)
+    mixed = laplace_update(stepped, nominal)
+    assert mixed.design.load_noise is not None and np.all(np.isfinite(np.asarray(mixed.u_map)))
+
+
+def test_measured_loads_cover_where_nominal_loads_are_biased(ur5):
+    # 8 fixed-seed campaigns whose true pull lost up to 5 %: the EIV posterior's errors
+    # are N(0, 1)-sized, the nominal-load posterior is off by several sd (k too stiff)
+    from stiffbayes.inference.fits import sample_design
+    from stiffbayes.inference.model import design_from_dataset
+    from stiffbayes.inference.priors import prior_from_meta
+
+    zs = {"eiv": [], "nominal": []}
+    for seed in range(8):
+        for name, measured in (("eiv", True), ("nominal", False)):
+            ds = _pull_data(ur5, seed=100 + seed, e=40, measured=measured)
+            prior = prior_from_meta(ds.meta)
+            samples, _, _ = sample_design(design_from_dataset(ds, prior), prior, method="laplace", num_chains=1,
+                                          num_samples=4000, seed=seed)
+            zs[name].append(_z(samples)[0])
+    eiv, nom = np.array(zs["eiv"]), np.array(zs["nominal"])
+    assert np.sqrt(np.mean(eiv**2)) < 1.5 and abs(eiv.mean()) < 0.6
+    assert nom.mean() > 1.5  # today's model: the load it assumes is 2.5 % too big on average
+    assert np.mean(np.abs(eiv) < 1.96) > 0.85 > np.mean(np.abs(nom) < 1.96)

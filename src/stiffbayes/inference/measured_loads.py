@@ -22,10 +22,13 @@ a dense block per experiment (every sensor and component of the experiment share
 same load error). With v_i = c D_e^{1/2} a_i (``Design.load_noise`` holds
 L_i = D_e^{1/2} T_i, (M, 6, n), so that v_i = c L_i x), Woodbury's identity gives the
 log density from one 6×6 matrix per experiment, C_e = I + Σ_{i∈e} v_i v_iᵀ / σ_i²,
-b_e = Σ_{i∈e} v_i r_i / σ_i² (r = y − mean):
+b_e = Σ_{i∈e} v_i r_i / σ_i² (r = y − mean), η_e = C_e⁻¹ b_e:
 
-.. math:: r^T \Sigma^{-1} r = \sum_i r_i^2/\sigma_i^2 - \sum_e b_e^T C_e^{-1} b_e, \qquad
+.. math:: r^T \Sigma^{-1} r = \sum_i \big(r_i - v_i^T \eta_{e(i)}\big)^2/\sigma_i^2 + \sum_e |\eta_e|^2, \qquad
           \log|\Sigma| = \sum_i \log \sigma_i^2 + \sum_e \log|C_e|
+
+(the least-squares form of Woodbury's r̃ᵀr̃ − bᵀC⁻¹b: a sum of squares, accurate also
+where the load term dominates and the textbook difference cancels)
 
 (exact also where some sd are 0: D^{1/2} enters, never D⁻¹).
 
@@ -131,17 +134,26 @@ def marginal_variance(design, log_k, sigma, load_scale=None):
 
 
 def _woodbury(v, r, sigma, experiment, mask):
-    """(quadratic form, log det) of Σ = diag(σ²) + (block-diagonal V Vᵀ) at residual r."""
+    """(quadratic form, log det) of Σ = diag(σ²) + (block-diagonal V Vᵀ) at residual r.
+
+    Whitened (u_i = v_i / σ_i, r̃_i = r_i / σ_i) and in the least-squares form
+
+        r̃ᵀ (I + U Uᵀ)⁻¹ r̃ = min_η |r̃ − U η|² + |η|²,  η* = C⁻¹ Uᵀ r̃ per experiment,
+
+    a sum of squares: no cancellation where the load term dominates (large compliances),
+    which the textbook |r̃|² − bᵀ C⁻¹ b loses to rounding (and an optimiser then exploits).
+    """
     m = r.shape[0]
-    w = jnp.where(mask, 1.0 / sigma**2, 0.0)
-    r = jnp.where(mask, r, 0.0)
-    outer = jax.ops.segment_sum(w[:, None, None] * v[:, :, None] * v[:, None, :], experiment, num_segments=m)
-    c = jnp.eye(6)[None] + outer  # (m, 6, 6): one per possible experiment (experiments <= rows)
-    b = jax.ops.segment_sum((w * r)[:, None] * v, experiment, num_segments=m)  # (m, 6)
+    inv = jnp.where(mask, 1.0 / sigma, 0.0)
+    u = v * inv[:, None]
+    rt = jnp.where(mask, r, 0.0) * inv
+    c = jnp.eye(6)[None] + jax.ops.segment_sum(u[:, :, None] * u[:, None, :], experiment, num_segments=m)  # experiments <= rows
+    b = jax.ops.segment_sum(rt[:, None] * u, experiment, num_segments=m)  # (m, 6)
     chol = jnp.linalg.cholesky(c)
-    z = jax.scipy.linalg.solve_triangular(chol, b[..., None], lower=True)[..., 0]
-    quad = jnp.sum(w * r * r) - jnp.sum(z * z)
-    logdet = jnp.sum(jnp.where(mask, jnp.log(sigma**2), 0.0)) + 2.0 * jnp.sum(jnp.log(jnp.diagonal(chol, axis1=1, axis2=2)))
+    eta = jax.scipy.linalg.cho_solve((chol, True), b[..., None])[..., 0]
+    res = rt - jnp.sum(u * eta[experiment], axis=1)
+    quad = jnp.sum(jnp.where(mask, res * res, 0.0)) + jnp.sum(eta * eta)
+    logdet = jnp.sum(jnp.where(mask, 2.0 * jnp.log(sigma), 0.0)) + 2.0 * jnp.sum(jnp.log(jnp.diagonal(chol, axis1=1, axis2=2)))
     return quad, logdet
 
 
