@@ -420,6 +420,12 @@ def report(rows, limits, rig_names, args, t0) -> int:
                 r_rnd = _ratio(sm["median_time_to_target_s"], t_rnd)
                 r_n = _ratio(sm["median_experiments_to_target"], base)
                 checks[f"{name}_time_over_adaptive-A"] = r_base
+                # paired by replicate (same truth, same pool), where both reached the target
+                ta = {r["replicate"]: r.get("time_to_target_s") for r in rr if r["strategy"] == "adaptive-A"}
+                pairs = [(r["time_to_target_s"] / ta[r["replicate"]], r["experiments_to_target"]) for r in rr if r["strategy"] == name
+                         and r.get("time_to_target_s") is not None and ta.get(r["replicate"]) is not None]
+                checks[f"{name}_paired_time_ratio_median"] = float(np.median([q for q, _ in pairs])) if pairs else None
+                checks[f"{name}_paired_replicates"] = len(pairs)
                 checks[f"{name}_time_over_random_at_most"] = r_rnd
                 checks[f"{name}_experiments_over_adaptive-A"] = r_n
                 checks[f"{name}_meets_time_targets"] = bool(r_base is not None and r_base <= 0.6 and (t_rnd is None or (r_rnd is not None and r_rnd <= 0.25))
@@ -444,7 +450,8 @@ def report(rows, limits, rig_names, args, t0) -> int:
         print(f"\n{rig_name}: limit N* median {pr['checks']['median_limit']:.2f} (duality gap median {pr['checks']['median_limit_gap']:.1e})")
         print(f"{'strategy':19s} {'reached':>8s} {'median n':>9s} {'n/limit':>8s} {'time [h]':>9s} {'coverage':>9s} {'band':>13s} {'median rmse':>12s}")
         for name, sm in pr["summary"].items():
-            b = sm["coverage_band_95"]
+            sm = {k: (math.nan if v is None else v) for k, v in sm.items()}  # None: no interval to cover (a stopped campaign)
+            b = [math.nan if v is None else v for v in sm["coverage_band_95"]]
             print(f"{name:19s} {sm['reached_target']:>4d}/{sm['replicates']:<3d} {sm['median_experiments_to_target']:>9.1f} "
                   f"{sm['median_ratio_to_limit'] if sm['median_ratio_to_limit'] is not None else math.nan:>8.2f} {sm['median_time_to_target_h']:>9.3f} "
                   f"{sm['coverage']:>9.3f} {b[0]:>6.3f}-{b[1]:.3f} {sm['median_rmse_log_k']:>12.4f}")
