@@ -259,18 +259,22 @@ def main(argv=None) -> int:
     ap.add_argument("--n-exp", type=int, default=N_EXP, help="experiments per campaign")
     ap.add_argument("--nuts", type=int, default=0, help="refit the first K replicates' EIV data with NUTS")
     ap.add_argument("--realistic", action="store_true", help="add effects neither model has (module docstring)")
+    ap.add_argument("--effects", type=json.loads, default=None, metavar="JSON",
+                    help='other effects (keys of REALISTIC), e.g. \'{"load_offset_sd": 0.002}\'; output *_effects.json')
     ap.add_argument("--protocol", choices=("batch", "sim"), default="batch",
                     help="batch: the simulator's physics in one jitted call per campaign; sim: its backends one experiment at a time")
     ap.add_argument("--out", type=Path, default=RESULTS)
     a = ap.parse_args(argv)
-    effects = REALISTIC if a.realistic else None
+    effects = REALISTIC if a.realistic else a.effects
+    if effects and set(effects) - set(REALISTIC):
+        ap.error(f"--effects: unknown key {sorted(set(effects) - set(REALISTIC))[0]!r} (known: {', '.join(REALISTIC)})")
     out = {"k_true": K_TRUE.tolist(), "sigma_tracker_m": SIGMA, "n_exp": a.n_exp, "pull_nominal_N": PULL_N,
            "pull_loss_max": PULL_LOSS, "sigma_force_N": SIGMA_FORCE, "sigma_moment_Nm": SIGMA_MOMENT,
            "effects": {"pull_loss": PULL_LOSS, **(effects or {})}, "fit": "laplace (every sigma known: plain Gaussian draws)",
            "replicates": "simulated protocol data sets of campaign size (fixed n_exp, random poses), not the adaptive loop",
            "protocol": a.protocol, "sim_check": sim_check(), **study(a.n, a.n_exp, a.nuts, effects, protocol=a.protocol)}
     a.out.mkdir(parents=True, exist_ok=True)
-    path = a.out / ("measured_loads_coverage" + ("_realistic" if a.realistic else "") + ("_sim" if a.protocol == "sim" else "") + ".json")
+    path = a.out / ("measured_loads_coverage" + ("_realistic" if a.realistic else "_effects" if a.effects else "") + ("_sim" if a.protocol == "sim" else "") + ".json")
     path.write_text(json.dumps(out, indent=2) + "\n")
     print(f"{a.n} campaigns x {a.n_exp} pulls of {PULL_N:g} N (true = nominal x {out['true_over_nominal']['mean']:.4f} on average, "
           f"{out['true_over_nominal']['min']:.4f}..{out['true_over_nominal']['max']:.4f}); 95 % intervals, 99 % band "
