@@ -287,6 +287,7 @@ def _z(samples):
     return (lk.mean(0) - np.log(K_TRUE)) / lk.std(0), lk
 
 
+@pytest.mark.slow  # compiles the NUTS driver for the measured-load model
 def test_nuts_laplace_and_emcee_share_the_measured_load_posterior(ur5):
     from scipy import stats
 
