@@ -172,7 +172,18 @@ def summarize(work: Path, args) -> dict:
         "every_aged_joint_flagged": bool(wear) and summ["wear"]["aged_flagged"] == summ["wear"]["aged_joints"],
         "no_unaged_robot_joint_flagged": bool(wear) and summ["wear"]["unaged_robot_flagged"] == 0,
     }
-    return {"benchmark": "fleet_benchmark", "settings": {k: v for k, v in vars(args).items() if k != "summarize"}, "summary": summ,
+    pred_sd = np.array([s["population"]["pred_sd"] for s in seeds])
+    summ["information_arithmetic"] = {
+        "note": ("linear-Gaussian estimate of what a prior of sd s_p saves on a joint that must reach sd s_t = 0.10/1.96 in log k: "
+                 "the data must bring 1/s_t^2 - 1/s_p^2 instead of 1/s_t^2, i.e. n_fleet/n_default ~ 1 - (s_t/s_p)^2 for the joint that "
+                 "decides the stopping"),
+        "median_predictive_sd": float(np.median(pred_sd)),
+        "expected_ratio": float(1 - (0.10 / 1.959964 / np.median(pred_sd)) ** 2),
+    }
+    notes = ["fast paths: every campaign's final fit is the loop's Laplace approximation (final_method='laplace', sigma known); "
+             "the population model is NUTS (numpyro, chains vectorised) on the campaigns' Gaussian posterior summaries",
+             f"seeds run: {len(seeds)} (asked: see settings; the command below reruns and extends them, --summarize rebuilds)"]
+    return {"benchmark": "fleet_benchmark", "notes": notes, "settings": {k: v for k, v in vars(args).items() if k != "summarize"}, "summary": summ,
             "machine": {"python": platform.python_version(), "cpus": os.cpu_count(), "loadavg_end": list(os.getloadavg())},
             "rows": seeds}
 
@@ -202,7 +213,7 @@ def figure(doc: dict, path: Path) -> None:
     mu = np.array([[(r["population"]["mu_low"][j], r["population"]["mu_high"][j], r["population"]["mu_true"][j]) for j in range(6)] for r in seeds])
     for j in range(6):
         c = mu[:, j, 2]
-        ax[2].errorbar(j + np.linspace(-0.3, 0.3, len(seeds)), np.zeros(len(seeds)), yerr=[c - mu[:, j, 0], mu[:, j, 1] - c], fmt="none", alpha=0.6)
+        ax[2].vlines(j + np.linspace(-0.3, 0.3, len(seeds)), mu[:, j, 0] - c, mu[:, j, 1] - c, color=f"C{j}", alpha=0.7)
     ax[2].axhline(0, color="k", lw=0.8)
     ax[2].set_title("95 % interval of μ_j − hidden μ_j (per seed)")
     ax[2].set_xticks(range(6), [f"j{j + 1}" for j in range(6)])
