@@ -30,11 +30,10 @@ simulator (``q_noise = 0``) does not.
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 
-from stiffbayes.errors import HardwareError, SafetyError
+from stiffbayes.campaign.measure import read_all, record_differential, settle
+from stiffbayes.errors import SafetyError
 
 __all__ = ["BatchPlan", "BatchMember", "BatchProposer", "BatchRunner", "store_keys"]
 
@@ -49,6 +48,8 @@ class BatchPlan:
         self.id: int | None = None
         self.unloaded: dict | None = None  # order -> {sensor: reading}
         self.errors: dict = {}  # order -> SafetyError of its unloaded visit
+        self.sensors: dict | None = None  # the sensor views of the batch (one fault epoch: its unloaded pass)
+        self.meter = None  # the force meter, zeroed before the load went on (or None)
 
     @property
     def size(self) -> int:
@@ -110,19 +111,7 @@ class BatchProposer:
         return self.queue.pop(0)
 
 
-def _settle(robot, settings) -> None:
-    # the loop's settle rule (loop._settle), repeated: this module may not import the loop
-    t0 = time.monotonic()
-    while not robot.is_steady():
-        if time.monotonic() - t0 > settings.settle_timeout_s:
-            raise HardwareError(f"robot not steady after {settings.settle_timeout_s:g} s; campaign stopped")
-        time.sleep(0.05)
-    if settings.dwell_s > 0:
-        time.sleep(settings.dwell_s)
-
-
-def _read(sensors) -> dict:
-    return {nm: np.asarray(b.read(), dtype=np.float64) for nm, b in sensors.items()}
+_settle = settle  # the loop's settle rule (stiffbayes.campaign.measure)
 
 
 class BatchRunner:
@@ -149,8 +138,8 @@ class BatchRunner:
 
     def measure(self, store, safe, backends, rig, settings, home, idx: int, plan):
         """Measure member ``plan.batch`` as experiment ``idx``; returns (q actual, wrench) as the loop's ``_measure``."""
+        from stiffbayes.campaign import measured_load
         from stiffbayes.mechanics.loads import wrench_base
-        from stiffbayes.mechanics.sensors import differential
 
         m = plan.batch
         bp, k = m.plan, m.order
@@ -159,13 +148,18 @@ class BatchRunner:
             if bp.unloaded is None:  # the unloaded pass over this member and the ones after it
                 self.finish(safe, backends)
                 bp.unloaded = {}
+                # one set of sensor views for the whole batch: on hardware each checks that no
+                # link fault or stop happened since the unloaded pass began (a fault between a
+                # member's unloaded and loaded reading interrupts it, it is redone alone)
+                bp.sensors = backends.sensors(idx)
                 for j in reversed(range(k, bp.size)):  # the route's order
                     try:
                         self._go(safe, rig, home, bp.loaded_q[j], settings)
                     except SafetyError as err:
                         bp.errors[j] = err
                         continue
-                    bp.unloaded[j] = _read(backends.sensors(idx))
+                    bp.unloaded[j] = read_all(bp.sensors)
+                bp.meter = measured_load.zero(backends)  # the force meter (if any), zeroed settled and unloaded
                 backends.load_handler.apply(safe, load, name)
                 self.on = (load, name)
                 _settle(safe, settings)
@@ -173,7 +167,8 @@ class BatchRunner:
                 raise bp.errors.pop(k)
             self._go(safe, rig, home, bp.loaded_q[k], settings)
             q_act = np.asarray(safe.actual_q(), dtype=np.float64)
-            loaded = _read(backends.sensors(idx))
+            loaded = read_all(bp.sensors)
+            measured = measured_load.read(bp.meter, rig.robot, load, q_act)  # (wrench, sd) under the load, or None
         except SafetyError:
             if k == bp.size - 1:
                 self.finish(safe, backends)
@@ -181,14 +176,8 @@ class BatchRunner:
         except BaseException:
             self.finish(safe, backends)
             raise
-        unloaded = bp.unloaded.pop(k)
-        for nm in loaded:
-            sensor = rig.sensors[nm]
-            d = np.asarray(differential(sensor, unloaded[nm], loaded[nm]), dtype=np.float64)
-            if np.allclose(loaded[nm] - unloaded[nm], d, rtol=0, atol=1e-15):  # as the loop stores them
-                store.record_reading(idx, nm, unloaded[nm], loaded[nm], sigma=sensor.sigma)
-            else:
-                store.record_reading(idx, nm, np.zeros_like(d), d, sigma=sensor.sigma)
+        record_differential(store, rig, idx, bp.unloaded.pop(k), loaded)  # as the loop stores them
+        measured_load.record(store, idx, measured)
         if k == bp.size - 1:
             self.finish(safe, backends)
         return q_act, np.asarray(wrench_base(rig.robot, load, q_act), dtype=np.float64)

@@ -69,6 +69,7 @@ from typing import Callable
 import numpy as np
 
 from stiffbayes.campaign.backends import make_backends
+from stiffbayes.campaign.measure import read_all, record_differential, settle
 from stiffbayes.campaign.batch_plan import BatchProposer, BatchRunner, store_keys
 from stiffbayes.campaign.config import (
     DEMO_DESCRIPTION,
@@ -94,7 +95,7 @@ from stiffbayes.campaign.routes import (
     plan_route,
     reachable_from,
 )
-from stiffbayes.errors import ConfigurationError, HardwareError, SafetyError, StiffbayesError
+from stiffbayes.errors import ConfigurationError, SafetyError, StiffbayesError
 from stiffbayes.hardware.bundle import AutomaticLoadHandler, Backends, OperatorLoadHandler
 
 __all__ = [
@@ -291,15 +292,7 @@ def _fmt_widths(h) -> str:
     return " ".join(f"{100 * v:.0f}%" if v < 10 else ">999%" for v in h)
 
 
-def _settle(robot, settings) -> None:
-    """Wait until the robot reports steady (``settle_timeout_s`` at most), then ``dwell_s``."""
-    t0 = time.monotonic()
-    while not robot.is_steady():
-        if time.monotonic() - t0 > settings.settle_timeout_s:
-            raise HardwareError(f"robot not steady after {settings.settle_timeout_s:g} s; campaign stopped")
-        time.sleep(0.05)
-    if settings.dwell_s > 0:
-        time.sleep(settings.dwell_s)
+_settle = settle  # the settle rule (stiffbayes.campaign.measure.settle)
 
 
 def _summary_dict(h, med, lo, hi, identified) -> dict:
@@ -314,7 +307,6 @@ def _measure(store, safe, backends: Backends, rig, settings, home, idx: int, pla
     cancels a baseline that drifts linearly in time (the load and unload take the same time).
     """
     from stiffbayes.campaign import measured_load
-    from stiffbayes.hardware.sample_set import read_together
     from stiffbayes.mechanics.loads import wrench_base
 
     load, name = rig.loads[plan.load_index], rig.load_names[plan.load_index]
@@ -324,30 +316,20 @@ def _measure(store, safe, backends: Backends, rig, settings, home, idx: int, pla
         _settle(safe, settings)
     q_act = np.asarray(safe.actual_q(), dtype=np.float64)
     sensors = backends.sensors(idx)
-    unloaded, _t = read_together(sensors)  # all sensors at once, after the settle (one timestamp)
+    unloaded = read_all(sensors)  # all sensors at once, after the settle (one timestamp)
     meter = measured_load.zero(backends)  # the force meter (if any), zeroed settled and unloaded
     backends.load_handler.apply(safe, load, name)
     try:
         _settle(safe, settings)
-        loaded, _t = read_together(sensors)
+        loaded = read_all(sensors)
         measured = measured_load.read(meter, rig.robot, load, q_act)  # (wrench, sd) under the load, or None
     finally:
         backends.load_handler.remove(safe, load, name)
     if settings.bracket:
         _settle(safe, settings)
-        after, _t = read_together(sensors)
+        after = read_all(sensors)
         unloaded = {nm: _bracket_mean(rig.sensors[nm], unloaded[nm], after[nm]) for nm in sensors}
-    from stiffbayes.mechanics.sensors import differential
-
-    for nm in sensors:
-        sensor = rig.sensors[nm]
-        d = np.asarray(differential(sensor, unloaded[nm], loaded[nm]), dtype=np.float64)
-        # stored as (unloaded = 0, loaded = differential) only where the absolute readings
-        # do not difference linearly (pose tracker rotations); else as read
-        if np.allclose(loaded[nm] - unloaded[nm], d, rtol=0, atol=1e-15):
-            store.record_reading(idx, nm, unloaded[nm], loaded[nm], sigma=sensor.sigma)
-        else:
-            store.record_reading(idx, nm, np.zeros_like(d), d, sigma=sensor.sigma)
+    record_differential(store, rig, idx, unloaded, loaded)
     measured_load.record(store, idx, measured)
     return q_act, np.asarray(wrench_base(rig.robot, load, q_act), dtype=np.float64)
 
