@@ -44,7 +44,6 @@ through :mod:`stiffbayes.fleet.store_pg` when it is installed).
 from __future__ import annotations
 
 import dataclasses
-import functools
 import json
 import math
 from pathlib import Path
@@ -321,13 +320,14 @@ def _numpyro_model(h, L, mu_loc, mu_scale, tau_scale):
     numpyro.factor("robots", jnp.sum(theta * h) - 0.5 * jnp.einsum("ri,rij,rj->", theta, L, theta))
 
 
-@functools.lru_cache(maxsize=8)
 def _mcmc(num_warmup: int, num_samples: int, num_chains: int):
     from numpyro.infer import MCMC, NUTS
 
+    # a fresh sampler per fit: numpyro's MCMC object keeps the last run's state, which a fit of
+    # another fleet size must not inherit
     kernel = NUTS(_numpyro_model, target_accept_prob=0.9)
     return MCMC(kernel, num_warmup=num_warmup, num_samples=num_samples, num_chains=num_chains, chain_method="vectorized",
-                progress_bar=False, jit_model_args=True)
+                progress_bar=False)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -518,7 +518,14 @@ def fit_population(records, *, model: str | None = None, which: str = "first", n
             mu_loc = np.mean([r.prior_mean for r in recs], axis=0)
     mu_loc = np.broadcast_to(np.asarray(mu_loc, np.float64), (n,))
     mc = _mcmc(int(num_warmup), int(num_samples), int(num_chains))
-    mc.run(jax.random.PRNGKey(int(seed)), h, L, mu_loc, float(mu_sd), float(tau_scale))
+    # start every chain near the robots' mean (numpyro's default, uniform(-2, 2) in the unconstrained
+    # space, puts μ ~ 10 log-units from the data, where a chain of the benchmark got stuck)
+    rng = np.random.default_rng(int(seed))
+    m_r = np.mean([r.log_k_mean for r in recs], axis=0)
+    init = {"mu": m_r + 0.02 * rng.standard_normal((int(num_chains), n)),
+            "tau": np.log(0.15) + 0.1 * rng.standard_normal((int(num_chains), n)),  # unconstrained: log τ
+            "z": 0.1 * rng.standard_normal((int(num_chains), len(recs), n))}
+    mc.run(jax.random.PRNGKey(int(seed)), h, L, mu_loc, float(mu_sd), float(tau_scale), init_params=init)
     s = mc.get_samples(group_by_chain=True)
     mu, tau, theta = (np.asarray(s[k], dtype=np.float64) for k in ("mu", "tau", "theta"))
     extra = mc.get_extra_fields(group_by_chain=True)
