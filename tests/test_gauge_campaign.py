@@ -36,8 +36,8 @@ from stiffbayes.hardware.serial_box import open_boxes
 from stiffbayes.mechanics.loads import HangingMass, wrench_base
 from stiffbayes.mechanics.sensors import DialGauge, design_matrix
 from stiffbayes.testing.fake_serial import FakeSerialBox, FakeSerialDevice, PoseGauge
-from stiffbayes.testing.fake_ur import HOME_Q, FakeURController
-from fake_rig import MASS, OFFSET
+from stiffbayes.testing.fake_ur import HOME_Q
+from fake_rig import MASS, OFFSET, campaign_toml, sim_controller
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 AXES = {"gauge_x": [1.0, 0.0, 0.0], "gauge_y": [0.0, 1.0, 0.0], "gauge_z": [0.0, 0.0, 1.0]}
@@ -108,21 +108,6 @@ driver = "{plugin}"
 port = "{port}"
 n_average = 5
 """
-CAMPAIGN = """
-store = "{store}"
-rig = "rig.toml"
-[campaign]
-strategy = "random"
-target = 0.3
-max_experiments = 8
-seed = {seed}
-n_candidates = 256
-n_draws = 16
-laplace_draws = 1000
-final_method = "laplace"
-refine = false
-settle_timeout_s = 10.0
-"""
 
 
 @pytest.fixture(scope="module")
@@ -137,20 +122,11 @@ def k_true(ur5):
 
 @pytest.fixture(scope="module")
 def fake(tmp_path_factory, k_true):
-    log = tmp_path_factory.mktemp("fake_ur_gauges") / "commands.jsonl"
-    f = FakeURController(log_path=log, plant="stiffbayes.testing.fake_ur:SimPlant",
-                         plant_kwargs={"k_true": [float(k) for k in k_true], "seed": 0}, control_hz=125.0, plant_hz=5.0,
-                         time_scale=25.0, finish_delay_s=0.05, start_timeout=240.0)
-    box: dict = {}
-    th = threading.Thread(target=lambda: box.setdefault("f", f.start()), daemon=True)
-    th.start()  # the plant compiles in its own process while this one compiles the campaign
-    warm = tmp_path_factory.mktemp("warm")
-    write_rig(warm, "127.0.0.1", {nm: POLL.format(name=nm, port="/dev/null") for nm in AXES}, store="w.db", seed=1)
-    hardware.dry_run(warm / "campaign.toml", n=2, out=lambda s: None)
-    th.join(300)
-    assert "f" in box, "fake controller did not start"
-    yield f
-    f.stop()
+    def warm(d):
+        write_rig(d, "127.0.0.1", {nm: POLL.format(name=nm, port="/dev/null") for nm in AXES}, store="w.db", seed=1)
+        hardware.dry_run(d / "campaign.toml", n=2, out=lambda s: None)
+
+    yield from sim_controller(tmp_path_factory, "fake_ur_gauges", k_true, warm)
 
 
 @pytest.fixture
@@ -197,7 +173,7 @@ def write_rig(d, host, tables, *, store, seed, load_handler="operator", extra=""
     head = RIG.format(mass=MASS, offset=OFFSET, host=host) + f'load_handler = "{load_handler}"\n' + extra
     gauges = "".join(GAUGE.format(name=nm, axis=ax, offset=OFFSET) for nm, ax in AXES.items())
     (d / "rig.toml").write_text(head + gauges + "".join(tables.values()))
-    (d / "campaign.toml").write_text(CAMPAIGN.format(store=store, seed=seed))
+    (d / "campaign.toml").write_text(campaign_toml(store, seed, max_experiments=8))
     return d / "campaign.toml", d / store
 
 

@@ -21,7 +21,6 @@ stopped or unarmed, setPayload with tool + load).
 from __future__ import annotations
 
 import datetime as dt
-import threading
 
 import numpy as np
 import pytest
@@ -36,8 +35,8 @@ from stiffbayes.hardware.prompts import ForceRigLoadHandler
 from stiffbayes.mechanics.loads import HangingMass, wrench_base
 from stiffbayes.mechanics.sensors import WirePotentiometer, design_matrix
 from stiffbayes.testing.fake_serial import FakeSerialDevice, PoseWire
-from stiffbayes.testing.fake_ur import HOME_Q, FakeURController
-from fake_rig import ANCHOR, L_WIRE, MASS, OFFSET, V_SUPPLY, wire_rig_head
+from stiffbayes.testing.fake_ur import HOME_Q
+from fake_rig import ANCHOR, L_WIRE, MASS, OFFSET, V_SUPPLY, campaign_toml, sim_controller, wire_rig_head
 
 TOOL_MASS = 0.3
 LOAD = {"type": "hanging_mass", "mass": MASS, "offset": OFFSET}
@@ -66,21 +65,6 @@ n_average = 5
 timeout_s = 0.5
 """
 
-CAMPAIGN = """
-store = "{store}"
-rig = "rig.toml"
-[campaign]
-strategy = "random"
-target = 0.3
-max_experiments = 10
-seed = {seed}
-n_candidates = 256
-n_draws = 16
-laplace_draws = 1000
-final_method = "laplace"
-refine = false
-settle_timeout_s = 10.0
-"""
 
 
 @pytest.fixture(scope="module")
@@ -95,22 +79,13 @@ def k_true(ur5):
 
 @pytest.fixture(scope="module")
 def fake(tmp_path_factory, k_true):
-    log = tmp_path_factory.mktemp("fake_ur_campaign") / "commands.jsonl"
-    f = FakeURController(log_path=log, plant="stiffbayes.testing.fake_ur:SimPlant",
-                         plant_kwargs={"k_true": [float(k) for k in k_true], "seed": 0}, control_hz=125.0, plant_hz=5.0,
-                         time_scale=25.0, finish_delay_s=0.05, start_timeout=240.0)
-    box: dict = {}
-    th = threading.Thread(target=lambda: box.setdefault("f", f.start()), daemon=True)
-    th.start()  # the plant compiles in its own process while this one compiles the campaign
-    warm = tmp_path_factory.mktemp("warm")
-    (warm / "rig.toml").write_text(RIG.format(anchor=ANCHOR, offset=OFFSET, mass=MASS, host="127.0.0.1", tool_mass=TOOL_MASS,
-                                              port="/dev/null", L=L_WIRE, V=V_SUPPLY))
-    (warm / "c.toml").write_text(CAMPAIGN.format(store="w.db", seed=1))
-    hardware.dry_run(warm / "c.toml", n=2, out=lambda s: None)
-    th.join(300)
-    assert "f" in box, "fake controller did not start"
-    yield f
-    f.stop()
+    def warm(d):
+        (d / "rig.toml").write_text(RIG.format(anchor=ANCHOR, offset=OFFSET, mass=MASS, host="127.0.0.1", tool_mass=TOOL_MASS,
+                                               port="/dev/null", L=L_WIRE, V=V_SUPPLY))
+        (d / "c.toml").write_text(campaign_toml("w.db", 1))
+        hardware.dry_run(d / "c.toml", n=2, out=lambda s: None)
+
+    yield from sim_controller(tmp_path_factory, "fake_ur_campaign", k_true, warm)
 
 
 @pytest.fixture
@@ -159,7 +134,7 @@ def make_config(d, fake, port, *, store="hw.db", seed=3):
     link.symlink_to(port)
     (d / "rig.toml").write_text(RIG.format(anchor=ANCHOR, offset=OFFSET, mass=MASS, host=fake.host, tool_mass=TOOL_MASS,
                                            port=link, L=L_WIRE, V=V_SUPPLY))
-    (d / "campaign.toml").write_text(CAMPAIGN.format(store=store, seed=seed))
+    (d / "campaign.toml").write_text(campaign_toml(store, seed))
     return d / "campaign.toml", d / store
 
 

@@ -29,8 +29,8 @@ from stiffbayes.campaign.store import CampaignStore, integrity_check
 from stiffbayes.errors import HardwareError
 from stiffbayes.mechanics.loads import ForcePull, wrench_base
 from stiffbayes.testing.fake_serial import FakeSerialDevice, PoseWire
-from stiffbayes.testing.fake_ur import HOME_Q, FakeURController
-from fake_rig import ANCHOR, L_WIRE, OFFSET, V_SUPPLY
+from stiffbayes.testing.fake_ur import HOME_Q
+from fake_rig import ANCHOR, L_WIRE, OFFSET, V_SUPPLY, campaign_toml, sim_controller
 
 PULL_N, DIRECTION, BIAS = 40.0, [0.0, 0.0, -1.0], -0.04
 N_SAMPLES = 100
@@ -84,21 +84,6 @@ n_average = 5
 timeout_s = 0.5
 """
 
-CAMPAIGN = """
-store = "{store}"
-rig = "rig.toml"
-[campaign]
-strategy = "random"
-target = 0.3
-max_experiments = 10
-seed = {seed}
-n_candidates = 256
-n_draws = 16
-laplace_draws = 1000
-final_method = "laplace"
-refine = false
-settle_timeout_s = 10.0
-"""
 
 
 @pytest.fixture(scope="module")
@@ -113,24 +98,14 @@ def k_true(ur5):
 
 @pytest.fixture(scope="module")
 def fake(tmp_path_factory, k_true):
-    log = tmp_path_factory.mktemp("fake_ur_pull") / "commands.jsonl"
-    f = FakeURController(log_path=log, plant="stiffbayes.testing.fake_ur:SimPlant",
-                         plant_kwargs={"k_true": [float(k) for k in k_true], "seed": 0, "effects": {"pull_bias": BIAS}},
-                         control_hz=125.0, plant_hz=5.0, time_scale=25.0, finish_delay_s=0.05, start_timeout=240.0,
-                         ft_noise=(SF, SM), ft_seed=11)
-    box: dict = {}
-    th = threading.Thread(target=lambda: box.setdefault("f", f.start()), daemon=True)
-    th.start()
-    th.join(300)
-    assert "f" in box, "fake controller did not start"
-    yield f
-    f.stop()
+    yield from sim_controller(tmp_path_factory, "fake_ur_pull", k_true, plant_kwargs={"effects": {"pull_bias": BIAS}},
+                              ft_noise=(SF, SM), ft_seed=11)
 
 
 def make_config(d, fake, port, *, store="pull.db", seed=3):
     (d / "rig.toml").write_text(RIG.format(anchor=ANCHOR, offset=OFFSET, pull=PULL_N, direction=DIRECTION, host=fake.host,
                                            n=N_SAMPLES, sf=FORCE_SD, sm=MOMENT_SD, port=port, L=L_WIRE, V=V_SUPPLY))
-    (d / "campaign.toml").write_text(CAMPAIGN.format(store=store, seed=seed))
+    (d / "campaign.toml").write_text(campaign_toml(store, seed))
     return d / "campaign.toml", d / store
 
 

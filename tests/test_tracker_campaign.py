@@ -18,7 +18,6 @@ import os
 import pty
 import subprocess
 import sys
-import threading
 
 import numpy as np
 import pytest
@@ -32,7 +31,8 @@ from stiffbayes.mechanics.loads import HangingMass, wrench_base
 from stiffbayes.mechanics.sensors import PointTracker, PoseTracker, design_matrix
 from stiffbayes.testing.fake_natnet import FakeNatNetServer
 from stiffbayes.testing.fake_tracker_stream import FakeTrackerStream
-from stiffbayes.testing.fake_ur import HOME_Q, FakeURController
+from stiffbayes.testing.fake_ur import HOME_Q
+from fake_rig import campaign_toml, sim_controller
 
 NEEDS_NATNET = pytest.mark.skipif(importlib.util.find_spec("natnet") is None, reason="the natnet package is not installed")
 
@@ -107,21 +107,6 @@ timeout_s = 1.0
 connect_timeout_s = 1.0
 """}
 
-CAMPAIGN = """
-store = "{store}"
-rig = "rig.toml"
-[campaign]
-strategy = "random"
-target = 0.3
-max_experiments = 10
-seed = {seed}
-n_candidates = 256
-n_draws = 16
-laplace_draws = 1000
-final_method = "laplace"
-refine = false
-settle_timeout_s = 10.0
-"""
 
 
 @pytest.fixture(scope="module")
@@ -136,20 +121,11 @@ def k_true(ur5):
 
 @pytest.fixture(scope="module")
 def fake(tmp_path_factory, k_true):
-    log = tmp_path_factory.mktemp("fake_ur_trackers") / "commands.jsonl"
-    f = FakeURController(log_path=log, plant="stiffbayes.testing.fake_ur:SimPlant",
-                         plant_kwargs={"k_true": [float(k) for k in k_true], "seed": 0}, control_hz=125.0, plant_hz=5.0,
-                         time_scale=25.0, finish_delay_s=0.05, start_timeout=240.0)
-    box: dict = {}
-    th = threading.Thread(target=lambda: box.setdefault("f", f.start()), daemon=True)
-    th.start()  # the plant compiles in its own process while this one compiles the campaign
-    warm = tmp_path_factory.mktemp("warm")
-    write_config(warm, "natnet", host="127.0.0.1", port=1510, handler="operator", seed=1, store="w.db")
-    hardware.dry_run(warm / "campaign.toml", n=2, out=lambda s: None)
-    th.join(300)
-    assert "f" in box, "fake controller did not start"
-    yield f
-    f.stop()
+    def warm(d):
+        write_config(d, "natnet", host="127.0.0.1", port=1510, handler="operator", seed=1, store="w.db")
+        hardware.dry_run(d / "campaign.toml", n=2, out=lambda s: None)
+
+    yield from sim_controller(tmp_path_factory, "fake_ur_trackers", k_true, warm)
 
 
 @pytest.fixture
@@ -163,7 +139,7 @@ def write_config(d, kind, *, host, port, handler, seed, store="hw.db"):
     rig = HEAD.format(sensor=SENSOR[kind], mass=MASS, offset=OFFSET, host=host)
     rig += LOADS[handler].format(host=host) + INSTRUMENT[kind].format(port=port, bfw=BASE_FROM_WORLD, n=N_AVG)
     (d / "rig.toml").write_text(rig)
-    (d / "campaign.toml").write_text(CAMPAIGN.format(store=store, seed=seed))
+    (d / "campaign.toml").write_text(campaign_toml(store, seed))
     return d / "campaign.toml", d / store
 
 
