@@ -42,8 +42,6 @@ delivered that much later: a stale buffer); :meth:`untrack` (tracking lost);
 
 from __future__ import annotations
 
-import collections
-import heapq
 import socket
 import struct
 import threading
@@ -52,6 +50,8 @@ from collections.abc import Callable
 
 import numpy as np
 from scipy.spatial.transform import Rotation
+
+from stiffbayes.testing._timed_stream import TimedStream
 
 __all__ = ["CLOCK_HZ", "FakeNatNetServer"]
 
@@ -73,7 +73,7 @@ def _quat_xyzw(r: np.ndarray) -> np.ndarray:
     return Rotation.from_matrix(r).as_quat()
 
 
-class FakeNatNetServer:
+class FakeNatNetServer(TimedStream):
     """Motive streaming one rigid body over NatNet unicast (module docstring).
 
     Parameters
@@ -86,37 +86,28 @@ class FakeNatNetServer:
     markers_body : (k, 3) marker positions in the body frame (model definition)
     """
 
+    #: run-time settings (:meth:`TimedStream.set`); the frame rate too
+    SETTINGS = TimedStream.SETTINGS | {"rate_hz"}
+
     def __init__(self, pose_fn: Callable[[], np.ndarray], *, host: str = "127.0.0.1", command_port: int = 0,
                  rate_hz: float = 120.0, body_id: int = 1, body_name: str = "tool_body", body_in_tool=None,
                  world_from_base=None, noise_m: float = 0.0, noise_rad: float = 0.0, latency_s: float = 0.004,
                  clock_offset_s: float = 1234.5, clock_rate: float = 1.0, seed: int = 0, markers_body=None,
                  start: bool = True):
+        self._init_stream(rate_hz, latency_s, clock_offset_s, clock_rate, seed)
         self.pose_fn = pose_fn
-        self.host, self.rate_hz = host, float(rate_hz)
+        self.host = host
         self.body_id, self.body_name = int(body_id), str(body_name)
         self.body_in_tool = np.eye(4) if body_in_tool is None else np.asarray(body_in_tool, dtype=np.float64)
         self.world_from_base = np.eye(4) if world_from_base is None else np.asarray(world_from_base, dtype=np.float64)
-        self.noise_m, self.noise_rad, self.latency_s = float(noise_m), float(noise_rad), float(latency_s)
-        self.clock_offset_s, self.clock_rate = float(clock_offset_s), float(clock_rate)
+        self.noise_m, self.noise_rad = float(noise_m), float(noise_rad)
         self.markers_body = np.array([[0.03, 0, 0], [0, 0.03, 0], [0, 0, 0.03]]) if markers_body is None \
             else np.asarray(markers_body, dtype=np.float64)
-        self._rng = np.random.default_rng(seed)
-        self._lock = threading.Lock()
         self.clients: dict = {}  # address -> last request (host monotonic)
-        self.garbage_rate = 0.0
         self._silent = self._untracked = False
-        self._stale: str | None = None
-        self._backlog_s = 0.0
-        self._pending: list[bytes] = []
-        self._history: collections.deque = collections.deque(maxlen=int(2 * self.rate_hz) + 1)
-        self._outbox: list = []  # heap of (send time, seq, data)
-        self._seq = 0
         self.frame_number = 0
-        self.n_frames = self.n_garbage = self.n_requests = 0
+        self.n_frames = self.n_requests = 0
         self.unplugged = False
-        self._t0 = time.monotonic()
-        self._jump = 0.0
-        self._stop = threading.Event()
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind((host, int(command_port)))
         self.sock.settimeout(0.05)
@@ -133,15 +124,6 @@ class FakeNatNetServer:
                 th.start()
         return self
 
-    def set(self, **kw) -> None:
-        """Change ``noise_m``, ``noise_rad``, ``latency_s``, ``garbage_rate``, ``pose_fn``, ``rate_hz`` at run time."""
-        allowed = {"noise_m", "noise_rad", "latency_s", "garbage_rate", "pose_fn", "rate_hz"}
-        with self._lock:
-            for k, v in kw.items():
-                if k not in allowed:
-                    raise ValueError(f"unknown setting {k!r} (known: {', '.join(sorted(allowed))})")
-                setattr(self, k, v)
-
     def silence(self, on: bool = True) -> None:
         """Stop (or resume) streaming frames; requests are still answered."""
         with self._lock:
@@ -151,30 +133,6 @@ class FakeNatNetServer:
         """The rigid body is lost by the cameras (tracking-valid bit clear, no marker)."""
         with self._lock:
             self._untracked = bool(on)
-
-    def stale(self, mode: str | None = "freeze") -> None:
-        """``"freeze"``: repeat the last frame; ``"replay"``: resend the last 2 s of frames; None: live again."""
-        if mode not in (None, "freeze", "replay"):
-            raise ValueError(f"mode must be 'freeze', 'replay' or None, got {mode!r}")
-        with self._lock:
-            self._stale = mode
-            self._replay = list(self._history)
-            self._replay_i = 0
-
-    def backlog(self, delay_s: float) -> None:
-        """From now on deliver every frame ``delay_s`` later than it was taken (0: on time)."""
-        with self._lock:
-            self._backlog_s = float(delay_s)
-
-    def clock_jump(self, dt_s: float) -> None:
-        """The server clock jumps by ``dt_s`` (negative: back)."""
-        with self._lock:
-            self._jump += float(dt_s)
-
-    def inject(self, raw: bytes) -> None:
-        """Send these bytes as one datagram to every client before the next frame."""
-        with self._lock:
-            self._pending.append(bytes(raw))
 
     def unplug(self) -> None:
         """Motive quits: the socket is closed, nothing more is sent or answered."""
@@ -195,11 +153,9 @@ class FakeNatNetServer:
         self.unplug()
 
     def server_time(self, t_host: float | None = None) -> float:
-        """The server clock [s] at host monotonic time ``t_host`` (default now)."""
-        t = time.monotonic() if t_host is None else t_host
-        return self.clock_offset_s + self.clock_rate * (t - self._t0) + self._jump
+        """Motive's clock (:meth:`TimedStream.instrument_time`) [s]."""
+        return self.instrument_time(t_host)
 
-    # ----------------------------------------------------------------- packets
     def server_info(self) -> bytes:
         body = b"Motive".ljust(256, b"\0") + bytes([3, 0, 0, 0]) + bytes([4, 0, 0, 0])
         body += struct.pack("<QHB", CLOCK_HZ, 1511, 0) + bytes([239, 255, 42, 99])
@@ -277,49 +233,19 @@ class FakeNatNetServer:
                 except OSError:
                     return
 
-    def _stream(self) -> None:
-        next_t = time.monotonic()
-        while not self._stop.is_set():
-            now = time.monotonic()
-            if now >= next_t:
-                next_t += 1.0 / self.rate_hz
-                if next_t < now:
-                    next_t = now + 1.0 / self.rate_hz
-                self._tick(now)
-            with self._lock:
-                due = []
-                while self._outbox and self._outbox[0][0] <= time.monotonic():
-                    due.append(heapq.heappop(self._outbox)[2])
-                wake = min(next_t, self._outbox[0][0]) if self._outbox else next_t
-            for d in due:
-                self._send_all(d)
-            self._stop.wait(max(0.0, wake - time.monotonic()))
+    # ------------------------------------------------ the stream engine's hooks
+    def _quiet(self) -> bool:
+        return self._silent or not self.clients
 
-    def _tick(self, t_exp: float) -> None:
-        with self._lock:
-            pending, self._pending = self._pending, []
-            if self._silent or not self.clients:
-                data = None
-            elif self._stale == "freeze" and self._history:
-                data = self._history[-1]
-            elif self._stale == "replay" and self._replay:
-                data = self._replay[self._replay_i % len(self._replay)]
-                self._replay_i += 1
-            elif self.garbage_rate and self._rng.random() < self.garbage_rate:
-                self.n_garbage += 1
-                data = self._rng.bytes(int(self._rng.integers(3, 120)))
-            else:
-                try:
-                    data = self.frame(t_exp)
-                except Exception:  # noqa: BLE001 - the truth is unavailable (the fake controller stopped)
-                    data = None
-                if data is not None:
-                    self._history.append(data)
-                    self.n_frames += 1
-            send_at = t_exp + self.latency_s + self._backlog_s
-            for raw in pending:
-                self._seq += 1
-                heapq.heappush(self._outbox, (time.monotonic(), self._seq, raw))
-            if data is not None:
-                self._seq += 1
-                heapq.heappush(self._outbox, (send_at, self._seq, data))
+    def _garbage(self) -> bytes:
+        return self._rng.bytes(int(self._rng.integers(3, 120)))
+
+    def _sample(self, t_exp: float) -> bytes:
+        return self.frame(t_exp)
+
+    def _counted(self) -> None:
+        self.n_frames += 1
+
+    def _deliver(self, due: list) -> None:
+        for d in due:  # one datagram each
+            self._send_all(d)

@@ -21,22 +21,21 @@ again), :meth:`backlog` (lines delivered that much later than taken), :meth:`inj
 
 from __future__ import annotations
 
-import collections
-import heapq
 import socket
 import threading
-import time
 from collections.abc import Callable
 
 import numpy as np
 from scipy.spatial.transform import Rotation
+
+from stiffbayes.testing._timed_stream import TimedStream
 
 __all__ = ["FakeTrackerStream"]
 
 _GARBAGE = (b"\x00\xff\xfe", b"12.5 abc 3", b"ERR 17 beam broken", b"1.0 2.0", b"nan nan nan nan", b"#")
 
 
-class FakeTrackerStream:
+class FakeTrackerStream(TimedStream):
     """A tracker's line stream on ``host:port`` (module docstring). Context manager; starts at once."""
 
     def __init__(self, pose_fn: Callable[[], np.ndarray], *, host: str = "127.0.0.1", port: int = 0,
@@ -48,28 +47,16 @@ class FakeTrackerStream:
 
         if fields not in ("point", "pose"):
             raise ValueError(f"fields must be 'point' or 'pose', got {fields!r}")
-        self.pose_fn, self.rate_hz, self.fields = pose_fn, float(rate_hz), fields
+        self._init_stream(rate_hz, latency_s, clock_offset_s, clock_rate, seed)
+        self.pose_fn, self.fields = pose_fn, fields
         self.length_unit, self._per_m = length_unit, 1.0 / LENGTH_UNITS[length_unit]
         self.header = header
         self.target_in_tool = np.eye(4) if target_in_tool is None else np.asarray(target_in_tool, dtype=np.float64)
         self.world_from_base = np.eye(4) if world_from_base is None else np.asarray(world_from_base, dtype=np.float64)
-        self.noise_m, self.noise_rad, self.latency_s = float(noise_m), float(noise_rad), float(latency_s)
-        self.clock_offset_s, self.clock_rate, self.decimals = float(clock_offset_s), float(clock_rate), int(decimals)
-        self.garbage_rate = 0.0
-        self._rng = np.random.default_rng(seed)
-        self._lock = threading.Lock()
+        self.noise_m, self.noise_rad, self.decimals = float(noise_m), float(noise_rad), int(decimals)
         self._clients: list[socket.socket] = []
         self._stalled = False
-        self._stale: str | None = None
-        self._backlog_s = 0.0
-        self._jump = 0.0
-        self._pending: list[bytes] = []
-        self._history: collections.deque = collections.deque(maxlen=int(2 * self.rate_hz) + 1)
-        self._outbox: list = []
-        self._seq = 0
-        self.n_lines = self.n_garbage = self.n_accepted = 0
-        self._t0 = time.monotonic()
-        self._stop = threading.Event()
+        self.n_lines = self.n_accepted = 0
         self._srv = socket.create_server((host, int(port)))
         self._srv.settimeout(0.05)
         self.host, self.port = self._srv.getsockname()[:2]
@@ -79,36 +66,9 @@ class FakeTrackerStream:
             th.start()
 
     # ----------------------------------------------------------------- control
-    def set(self, **kw) -> None:
-        """Change ``noise_m``, ``noise_rad``, ``latency_s``, ``garbage_rate``, ``pose_fn`` at run time."""
-        allowed = {"noise_m", "noise_rad", "latency_s", "garbage_rate", "pose_fn"}
-        with self._lock:
-            for k, v in kw.items():
-                if k not in allowed:
-                    raise ValueError(f"unknown setting {k!r} (known: {', '.join(sorted(allowed))})")
-                setattr(self, k, v)
-
     def stall(self, on: bool = True) -> None:
         with self._lock:
             self._stalled = bool(on)
-
-    def stale(self, mode: str | None = "freeze") -> None:
-        if mode not in (None, "freeze", "replay"):
-            raise ValueError(f"mode must be 'freeze', 'replay' or None, got {mode!r}")
-        with self._lock:
-            self._stale, self._replay, self._replay_i = mode, list(self._history), 0
-
-    def backlog(self, delay_s: float) -> None:
-        with self._lock:
-            self._backlog_s = float(delay_s)
-
-    def clock_jump(self, dt_s: float) -> None:
-        with self._lock:
-            self._jump += float(dt_s)
-
-    def inject(self, raw: bytes) -> None:
-        with self._lock:
-            self._pending.append(bytes(raw))
 
     def drop(self) -> None:
         """Close every client connection (the adapter restarts its socket); new ones are accepted."""
@@ -142,10 +102,6 @@ class FakeTrackerStream:
     @property
     def n_clients(self) -> int:
         return len(self._clients)
-
-    def instrument_time(self, t_host: float | None = None) -> float:
-        t = time.monotonic() if t_host is None else t_host
-        return self.clock_offset_s + self.clock_rate * (t - self._t0) + self._jump
 
     # ----------------------------------------------------------------- lines
     def header_line(self) -> bytes:
@@ -199,48 +155,18 @@ class FakeTrackerStream:
                         self._clients.remove(c)
                 c.close()
 
-    def _stream(self) -> None:
-        next_t = time.monotonic()
-        while not self._stop.is_set():
-            now = time.monotonic()
-            if now >= next_t:
-                next_t += 1.0 / self.rate_hz
-                if next_t < now:
-                    next_t = now + 1.0 / self.rate_hz
-                self._tick(now)
-            with self._lock:
-                due = []
-                while self._outbox and self._outbox[0][0] <= time.monotonic():
-                    due.append(heapq.heappop(self._outbox)[2])
-                wake = min(next_t, self._outbox[0][0]) if self._outbox else next_t
-            if due:
-                self._send(b"".join(due))
-            self._stop.wait(max(0.0, wake - time.monotonic()))
+    # ------------------------------------------------ the stream engine's hooks
+    def _quiet(self) -> bool:
+        return self._stalled or not self._clients
 
-    def _tick(self, t_exp: float) -> None:
-        with self._lock:
-            pending, self._pending = self._pending, []
-            if self._stalled or not self._clients:
-                data = None
-            elif self._stale == "freeze" and self._history:
-                data = self._history[-1]
-            elif self._stale == "replay" and self._replay:
-                data = self._replay[self._replay_i % len(self._replay)]
-                self._replay_i += 1
-            elif self.garbage_rate and self._rng.random() < self.garbage_rate:
-                self.n_garbage += 1
-                data = _GARBAGE[int(self._rng.integers(len(_GARBAGE)))] + b"\n"
-            else:
-                try:
-                    data = self.sample_line(t_exp)
-                except Exception:  # noqa: BLE001 - the truth is unavailable (the fake controller stopped)
-                    data = None
-                if data is not None:
-                    self._history.append(data)
-                    self.n_lines += 1
-            for raw in pending:
-                self._seq += 1
-                heapq.heappush(self._outbox, (time.monotonic(), self._seq, raw))
-            if data is not None:
-                self._seq += 1
-                heapq.heappush(self._outbox, (t_exp + self.latency_s + self._backlog_s, self._seq, data))
+    def _garbage(self) -> bytes:
+        return _GARBAGE[int(self._rng.integers(len(_GARBAGE)))] + b"\n"
+
+    def _sample(self, t_exp: float) -> bytes:
+        return self.sample_line(t_exp)
+
+    def _counted(self) -> None:
+        self.n_lines += 1
+
+    def _deliver(self, due: list) -> None:
+        self._send(b"".join(due))
