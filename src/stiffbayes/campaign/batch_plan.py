@@ -111,9 +111,6 @@ class BatchProposer:
         return self.queue.pop(0)
 
 
-_settle = settle  # the loop's settle rule (stiffbayes.campaign.measure)
-
-
 class BatchRunner:
     """Measures a batch's members (module docstring); keeps which load is on the arm."""
 
@@ -127,7 +124,7 @@ class BatchRunner:
             return
         for w in plan_route(rig.robot, rig.envelope, safe.actual_q(), q, home, speed=safe.speed, acc=safe.acc, payload_kg=safe.payload_kg):
             safe.move_joints(w)
-            _settle(safe, settings)
+            settle(safe, settings)
 
     def finish(self, safe, backends) -> None:
         """Take the batch's load off (the end of a batch, a campaign, or before another batch)."""
@@ -162,7 +159,7 @@ class BatchRunner:
                 bp.meter = measured_load.zero(backends)  # the force meter (if any), zeroed settled and unloaded
                 backends.load_handler.apply(safe, load, name)
                 self.on = (load, name)
-                _settle(safe, settings)
+                settle(safe, settings)
             if k in bp.errors:
                 raise bp.errors.pop(k)
             self._go(safe, rig, home, bp.loaded_q[k], settings)

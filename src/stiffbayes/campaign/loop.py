@@ -292,9 +292,6 @@ def _fmt_widths(h) -> str:
     return " ".join(f"{100 * v:.0f}%" if v < 10 else ">999%" for v in h)
 
 
-_settle = settle  # the settle rule (stiffbayes.campaign.measure.settle)
-
-
 def _summary_dict(h, med, lo, hi, identified) -> dict:
     return {"joint": list(range(1, len(h) + 1)), "median": med, "ci_low": lo, "ci_high": hi, "rel_halfwidth": h, "identified": identified}
 
@@ -313,20 +310,20 @@ def _measure(store, safe, backends: Backends, rig, settings, home, idx: int, pla
     for q in plan_route(rig.robot, rig.envelope, safe.actual_q(), plan.q, home, speed=safe.speed, acc=safe.acc,
                         payload_kg=safe.payload_kg):
         safe.move_joints(q)
-        _settle(safe, settings)
+        settle(safe, settings)
     q_act = np.asarray(safe.actual_q(), dtype=np.float64)
     sensors = backends.sensors(idx)
     unloaded = read_all(sensors)  # all sensors at once, after the settle (one timestamp)
     meter = measured_load.zero(backends)  # the force meter (if any), zeroed settled and unloaded
     backends.load_handler.apply(safe, load, name)
     try:
-        _settle(safe, settings)
+        settle(safe, settings)
         loaded = read_all(sensors)
         measured = measured_load.read(meter, rig.robot, load, q_act)  # (wrench, sd) under the load, or None
     finally:
         backends.load_handler.remove(safe, load, name)
     if settings.bracket:
-        _settle(safe, settings)
+        settle(safe, settings)
         after = read_all(sensors)
         unloaded = {nm: _bracket_mean(rig.sensors[nm], unloaded[nm], after[nm]) for nm in sensors}
     record_differential(store, rig, idx, unloaded, loaded)
