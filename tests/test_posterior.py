@@ -174,3 +174,54 @@ def test_predict_deflection_is_the_posterior_predictive(fitted):
     assert np.allclose(c @ w[0, 0], H[0, 0] @ (1.0 / (1.0 / x.mean(0))), rtol=1e-9)
     with pytest.raises(ConfigurationError, match="unknown sensor"):
         post.predict_deflection(q[0, 0], pull, "laser")
+
+
+def test_draws_file_is_what_arviz_writes(tmp_path):
+    """A fit's Draws write the netCDF file without ArviZ; ArviZ reads it back to the InferenceData of the same groups."""
+    from stiffbayes.inference.idata import Draws
+
+    rng = np.random.default_rng(4)
+    lk = rng.normal(size=(2, 50, 6))
+    groups = {
+        "posterior": {"log_k": lk, "k": np.exp(lk), "sigma": rng.uniform(1, 2, (2, 50, 2)), "hd_shape": rng.normal(size=(2, 50, 3))},
+        "sample_stats": {"diverging": rng.uniform(size=(2, 50)) < 0.1, "n_steps": rng.integers(1, 9, (2, 50))},
+        "log_likelihood": {"obs": rng.normal(size=(2, 50, 7))},
+        "observed_data": {"obs": rng.normal(size=7)},
+    }
+    coords = {"joint": np.arange(1, 7), "sensor": ["tracker", "gauge 2"], "reading": np.arange(7), "load_case": np.arange(0)}
+    dims = {"log_k": ["joint"], "k": ["joint"], "sigma": ["sensor"], "obs": ["reading"]}
+    d = Draws(groups, coords, dims, attrs={"stiffbayes": '{"method": "nuts"}'})
+    d.write_netcdf(tmp_path / "d.nc")
+    back, ref = az.from_netcdf(tmp_path / "d.nc"), d.to_inference_data()
+    assert set(back.groups()) == set(ref.groups())
+    for g in ref.groups():
+        a, b = getattr(ref, g), getattr(back, g)
+        assert set(a.data_vars) == set(b.data_vars)
+        for v in a.data_vars:
+            assert a[v].dims == b[v].dims and a[v].dtype == b[v].dtype, (g, v)
+            np.testing.assert_array_equal(a[v].values, b[v].values)
+        for c in a.coords:
+            np.testing.assert_array_equal(a.coords[c].values, b.coords[c].values)
+    assert back.posterior.attrs["stiffbayes"] == '{"method": "nuts"}'
+    assert [str(s) for s in back.posterior["sigma"].coords["sensor"].values] == ["tracker", "gauge 2"]
+
+
+def test_fit_never_imports_arviz():
+    """A NUTS fit, its summary, checks and file need no ArviZ or scipy.stats (issue 11: ~1 s of import); .idata builds it on demand."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, tempfile, pathlib\n"
+        "from stiffbayes.data.examples import example_table_path\n"
+        "from stiffbayes.inference.fits import fit\n"
+        "post = fit(example_table_path(), method='nuts', num_chains=2, num_samples=60, num_warmup=60, progress=False)\n"
+        "post.to_dict(); post.to_netcdf(pathlib.Path(tempfile.mkdtemp()) / 'p.nc')\n"
+        "assert post.checks is not None\n"
+        "print(sorted(m for m in ('arviz', 'scipy.stats', 'xarray', 'optimistix') if m in sys.modules))\n"
+        "post.idata\n"
+        "print('arviz' in sys.modules)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split("\n")[:2] == ["[]", "True"], out.stdout

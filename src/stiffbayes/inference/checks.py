@@ -65,7 +65,8 @@ from __future__ import annotations
 import functools
 
 import numpy as np
-from scipy import special, stats
+# scipy.special, not scipy.stats: the same functions (stats calls these), without ~0.5 s of import in every fit
+from scipy import special
 
 from stiffbayes.errors import ConfigurationError
 from stiffbayes.inference.loo import (
@@ -143,7 +144,7 @@ def ppc_chi2(y, mu, sigma, groups=None, *, likelihood="normal", nu=4.0, seed=0):
     sigma = np.broadcast_to(np.asarray(sigma, np.float64), mu.shape)
     z2 = ((y[None, :] - mu) / sigma) ** 2
     rng = np.random.default_rng(seed)
-    zrep2 = None if likelihood == "normal" else stats.t.rvs(nu, size=mu.shape, random_state=rng) ** 2
+    zrep2 = None if likelihood == "normal" else rng.standard_t(nu, size=mu.shape) ** 2  # = stats.t.rvs(nu, random_state=rng)
 
     def p_of(sel):
         t_obs = z2[:, sel].sum(axis=1)
@@ -174,12 +175,14 @@ def pointwise_loglik(y, mu, sigma, *, likelihood="normal", nu=4.0):
     z = (np.asarray(y)[None, :] - mu) / sigma
     if likelihood == "normal":
         return -0.5 * z**2 - np.log(sigma) - 0.5 * np.log(2 * np.pi)
-    return stats.t.logpdf(z, nu) - np.log(sigma)
+    logpdf = (special.gammaln(0.5 * (nu + 1)) - special.gammaln(0.5 * nu) - 0.5 * np.log(nu * np.pi)
+              - 0.5 * (nu + 1) * np.log1p(z * z / nu))  # Student-t log density (stats.t.logpdf)
+    return logpdf - np.log(sigma)
 
 
 def outlier_threshold(m: int, alpha: float = ALPHA_OUTLIER) -> float:
     r"""z_α = Φ⁻¹(1 − α / (2 m)): the |residual| one of m N(0, 1) readings exceeds with probability ≤ α."""
-    return float(stats.norm.isf(alpha / (2 * max(int(m), 1))))
+    return float(-special.ndtri(alpha / (2 * max(int(m), 1))))  # = stats.norm.isf
 
 
 def diagnose(r, g, mu_over_sigma, experiment, covariates, *, alpha: float = ALPHA_DIAGNOSIS):
@@ -227,7 +230,7 @@ def diagnose(r, g, mu_over_sigma, experiment, covariates, *, alpha: float = ALPH
     nu = np.linalg.norm(u_perp, axis=0)
     ok = nu > 1e-12 * np.maximum(np.linalg.norm(u, axis=0), 1e-300)
     c = np.clip((r @ u_perp) / (np.where(ok, nu, 1.0) * nr), -0.999999, 0.999999)
-    p = 2 * stats.t.sf(np.abs(c) * np.sqrt(dof / (1 - c * c)), dof)
+    p = 2 * special.stdtr(dof, -np.abs(c) * np.sqrt(dof / (1 - c * c)))  # = 2 stats.t.sf(|t|, dof)
     for (label, joint, _), ci, pi, oki in zip(cands, c, p, ok):
         if oki:
             out.append({"label": label, "joint": None if joint is None else int(joint) + 1, "r": float(ci), "p": float(pi),
@@ -246,15 +249,19 @@ def experiment_covariates(robot, q, wrench):
     r"""Per-experiment covariates of the diagnosis: gravity torques τ_g(q) (E, n), load
     torques Jᵀ w (E, n) and the load magnitude |f| (E,) (jitted, batch padded to a bucket)."""
     global _COV_JIT
-    import jax
     import jax.numpy as jnp
 
     from stiffbayes._buckets import bucket
     from stiffbayes.kinematics.chain import jacobian_base
     from stiffbayes.mechanics.elastostatics import gravity_torques
 
-    if _COV_JIT is None:
-        _COV_JIT = jax.jit(lambda rb, qq, ww: (gravity_torques(rb, qq), jnp.einsum("eki,ek->ei", jacobian_base(rb, qq), ww)))
+    if _COV_JIT is None:  # a traced program: a warm process loads it from disk (stiffbayes._traces)
+        from stiffbayes._traces import traced
+        from stiffbayes.kinematics import _native
+
+        _COV_JIT = traced("experiment_covariates",
+                          lambda rb, qq, ww: (gravity_torques(rb, qq), jnp.einsum("eki,ek->ei", jacobian_base(rb, qq), ww)),
+                          custom_calls=(_native.TARGET,), prepare=_native.available)
     q = np.asarray(q, np.float64)
     w = np.asarray(wrench, np.float64)
     e = q.shape[0]

@@ -57,7 +57,6 @@ from stiffbayes.errors import ConfigurationError
 from stiffbayes.inference.checks import experiment_covariates, model_checks
 from stiffbayes.inference.exact_linear import _exact_linear
 from stiffbayes.inference.idata import _fixed_sigmas, _to_idata
-from stiffbayes.inference.laplace import laplace_fit
 from stiffbayes.inference.mcmc import _emcee, _nuts
 from stiffbayes.inference.model import Design, check_options, design_from_dataset
 from stiffbayes.inference.models import attach_model, check_model
@@ -261,6 +260,8 @@ def _sample(design, prior, cfg, method, num_chains, num_samples, num_warmup, see
     if method == "exact-linear":
         return _exact_linear(design, prior, cfg, num_chains * num_samples, seed)
     if method == "laplace":
+        from stiffbayes.inference.laplace import laplace_fit  # optimistix: imported only where a fit needs it
+
         st = laplace_fit(design, prior, num_draws=num_chains * num_samples, seed=seed, _cfg=cfg, **options)
         return st.samples(), {}, st.info()
     if method == "nuts":

@@ -1,10 +1,18 @@
-"""A fit's draws as an ArviZ InferenceData: posterior, observed data, pointwise log-likelihood.
+"""A fit's draws in the groups of an ArviZ InferenceData: posterior, observed data, pointwise log-likelihood.
 
-:func:`_to_idata` is what every method's :class:`~stiffbayes.inference.posterior.Posterior`
-holds: groups ``posterior`` (``log_k``, ``k``, and ``sigma``/``load_scale`` where
-inferred), ``observed_data`` (the real readings), ``sample_stats`` (NUTS) and
-``log_likelihood`` (pointwise, for LOO/WAIC, computed in chunks of draws with one
-compilation). :func:`_fixed_sigmas` records the σ that were given rather than inferred.
+:func:`_to_idata` makes what every method's :class:`~stiffbayes.inference.posterior.Posterior`
+holds: a :class:`Draws` with the groups ``posterior`` (``log_k``, ``k``, and
+``sigma``/``load_scale`` where inferred), ``observed_data`` (the real readings),
+``sample_stats`` (NUTS) and ``log_likelihood`` (pointwise, for LOO/WAIC, computed in
+chunks of draws with one compilation). :func:`_fixed_sigmas` records the σ that were
+given rather than inferred.
+
+:class:`Draws` keeps the groups as numpy arrays and builds the ArviZ object only when
+asked (:meth:`Draws.to_inference_data`, what ``Posterior.idata`` returns), and writes
+the netCDF file ArviZ writes (one netCDF4 group per InferenceData group, every dimension
+with its coordinate) with h5netcdf directly: ``import arviz`` and xarray cost ~1 s of
+a ``stiffbayes fit`` that takes 3 (issue 11). ``arviz.from_netcdf`` reads the file back
+to the same InferenceData (tests/test_posterior.py).
 """
 
 from __future__ import annotations
@@ -12,16 +20,18 @@ from __future__ import annotations
 import functools
 import warnings
 
-import arviz as az
 import jax
 import jax.numpy as jnp
 import numpy as np
 import numpyro
 from numpyro.infer.util import log_likelihood as _np_log_likelihood
 
+from stiffbayes._traces import traced
 from stiffbayes.inference.model import Design
 from stiffbayes.inference.models import EXTRA_SITES
 from stiffbayes.inference.potential import _bound_model
+from stiffbayes.kinematics._native import TARGET as _NATIVE_TARGET
+from stiffbayes.kinematics._native import available as _native_available
 
 
 def _fixed_sigmas(design: Design) -> dict:
@@ -61,20 +71,94 @@ def _to_idata(design, prior, cfg, samples, stats, *, log_likelihood=True):
         groups["sample_stats"] = {k: np.asarray(v) for k, v in stats.items()}
     if log_likelihood:
         groups["log_likelihood"] = {"obs": _log_likelihood(design, prior, cfg, samples)}
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        return az.from_dict(**groups, coords=coords, dims=dims)
+    return Draws(groups, coords, dims)
+
+
+_SAMPLE_GROUPS = ("posterior", "sample_stats", "log_likelihood")
+
+
+class Draws:
+    """InferenceData groups as numpy arrays: ``groups[group][var]``, ArviZ's ``coords`` and ``dims``.
+
+    Sample groups (posterior, sample_stats, log_likelihood) have leading (chain, draw)
+    axes; ``observed_data`` has none. A variable's other axes are named by ``dims[var]``,
+    else ``{var}_dim_{i}`` (ArviZ's default); every dimension has a coordinate (``coords``,
+    else 0..n−1). ``attrs`` are the posterior group's attributes.
+    """
+
+    def __init__(self, groups: dict, coords: dict, dims: dict, attrs: dict | None = None):
+        self.groups = {g: dict(v) for g, v in groups.items()}
+        self.coords = dict(coords)
+        self.dims = dict(dims)
+        self.attrs = dict(attrs or {})
+
+    def var_dims(self, group: str, name: str) -> list:
+        a = self.groups[group][name]
+        lead = ["chain", "draw"] if group in _SAMPLE_GROUPS else []
+        rest = a.ndim - len(lead)
+        given = list(self.dims.get(name, []))[:rest]
+        return lead + given + [f"{name}_dim_{i}" for i in range(len(given), rest)]
+
+    def coord(self, dim: str, size: int) -> np.ndarray:
+        if dim in self.coords and dim not in ("chain", "draw"):
+            return np.asarray(self.coords[dim])
+        return np.arange(size)
+
+    def to_inference_data(self):
+        """The ``arviz.InferenceData`` of these groups (imports ArviZ)."""
+        import arviz as az
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            idata = az.from_dict(**self.groups, coords=self.coords, dims=self.dims)
+        idata.posterior.attrs.update(self.attrs)
+        return idata
+
+    def write_netcdf(self, path) -> None:
+        """Write the groups as ArviZ's ``InferenceData.to_netcdf`` does (h5netcdf, netCDF4 groups)."""
+        import h5netcdf
+        import h5py
+
+        from stiffbayes import __version__
+
+        with h5netcdf.File(path, "w") as f:
+            for gname, variables in self.groups.items():
+                g = f.create_group(gname)
+                sizes = {}
+                for name, a in variables.items():
+                    for d, n in zip(self.var_dims(gname, name), np.shape(a)):
+                        sizes.setdefault(d, n)
+                for d, n in sizes.items():
+                    g.dimensions[d] = n
+                for d, n in sizes.items():
+                    c = self.coord(d, n)
+                    if c.dtype.kind in "UO":
+                        g.create_variable(d, (d,), dtype=h5py.string_dtype(), data=np.asarray(c, dtype=object))
+                    else:
+                        g.create_variable(d, (d,), data=c)
+                for name, a in variables.items():
+                    a = np.asarray(a)
+                    if a.dtype == bool:  # xarray's encoding of a boolean: int8 with dtype="bool"
+                        v = g.create_variable(name, tuple(self.var_dims(gname, name)), data=a.astype(np.int8))
+                        v.attrs["dtype"] = "bool"
+                    else:
+                        g.create_variable(name, tuple(self.var_dims(gname, name)), data=a)
+                g.attrs["inference_library"] = "stiffbayes"
+                g.attrs["inference_library_version"] = __version__
+                if gname == "posterior":
+                    for k, v in self.attrs.items():
+                        g.attrs[k] = v
 
 
 @functools.lru_cache(maxsize=None)
 def _loglik_fn(key):
     model = _bound_model(key)
 
-    @jax.jit
     def f(design, prior, flat):
         return _np_log_likelihood(model, flat, design, prior, observations=design.value)["obs"]
 
-    return f
+    # traced once per machine and version (stiffbayes._traces): a warm fit does not trace the model again
+    return traced("loglik", f, static=(key,), custom_calls=(_NATIVE_TARGET,), prepare=_native_available)
 
 
 def _obs_moments(fn):
@@ -90,7 +174,6 @@ def _obs_moments(fn):
 def _moments_fn(key):
     model = _bound_model(key)
 
-    @jax.jit
     def f(design, prior, flat):
         def one(draw):
             tr = numpyro.handlers.trace(numpyro.handlers.substitute(numpyro.handlers.seed(model, 0), data=draw)).get_trace(
@@ -101,7 +184,7 @@ def _moments_fn(key):
 
         return jax.vmap(one)(flat)
 
-    return f
+    return traced("predictive_moments", f, static=(key,), custom_calls=(_NATIVE_TARGET,), prepare=_native_available)
 
 
 def predictive_moments(design, prior, cfg, flat):

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import functools
 
-import arviz as az
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -42,6 +41,7 @@ from stiffbayes.inference.potential import (
     _tools_key,
 )
 from stiffbayes.inference.priors import Prior, prior_from_meta
+from stiffbayes.inference.psis import psislw
 from stiffbayes.kinematics._native import TARGET as _NATIVE_TARGET
 from stiffbayes.kinematics._native import available as _native_available
 
@@ -186,13 +186,14 @@ def _psis_resample(draws: dict, log_w: np.ndarray, seed: int):
     With draws u_s ~ q = N(u*, c² H⁻¹) (c = :data:`PSIS_SPREAD`) and
     w_s ∝ p(u_s | y) / q(u_s), the largest weights
     are replaced by the order statistics of a fitted generalised Pareto tail
-    (``arviz.psislw``), and S draws are taken again by systematic resampling with
+    (:func:`~stiffbayes.inference.psis.psislw`, ArviZ's algorithm), and S draws are taken
+    again by systematic resampling with
     probabilities w̃_s. Returns (draws, k̂, ESS = 1 / Σ w̃²). k̂ < 0.7: the corrected
     draws are reliable; above, the approximation is too far from the posterior.
     """
     lw = np.where(np.isfinite(log_w), log_w, -np.inf)
     lw = lw - np.max(lw)
-    smoothed, khat = az.psislw(lw.copy())
+    smoothed, khat = psislw(lw)
     w = np.exp(smoothed - np.max(smoothed))
     w /= w.sum()
     n = w.shape[0]

@@ -15,13 +15,15 @@ import warnings
 
 import numpy as np
 
+from stiffbayes.inference.psis import psislw
+
 __all__ = ["find_outliers", "gaussian_loo_residuals", "loo_checks", "moment_loo_residuals"]
 
 
 def loo_checks(y, mu, sigma, loglik):
     r"""PSIS-LOO on the pointwise log-likelihood and the LOO-standardized residuals.
 
-    One :func:`arviz.psislw` call on −log p(y_i | θ_s) gives the smoothed log weights
+    One :func:`~stiffbayes.inference.psis.psislw` call (ArviZ's PSIS) on −log p(y_i | θ_s) gives the smoothed log weights
     lw_{s,i} and the Pareto k̂_i; then, as :func:`arviz.loo` (pointwise) computes them,
     elpd_loo = Σ_i log Σ_s exp(lw_{s,i} + ll_{s,i}) and p_loo = lppd − elpd_loo with
     lppd = Σ_i log mean_s exp(ll_{s,i}). (The same numbers as ``arviz.loo`` with
@@ -30,13 +32,12 @@ def loo_checks(y, mu, sigma, loglik):
     Returns a dict: ``elpd_loo``, ``p_loo``, ``pareto_k`` (m,), ``residual_loo`` (m,)
     (module docstring).
     """
-    import arviz as az
     from scipy.special import logsumexp
 
     s = loglik.shape[0]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        lw, k = az.psislw(-loglik.T.copy())  # (m, S), normalised
+        lw, k = psislw(-loglik.T)  # (m, S), normalised
     elpd_i = logsumexp(lw + loglik.T, axis=1)
     lppd_i = logsumexp(loglik, axis=0) - np.log(s)
     r_loo = _weighted_residuals(y, mu, sigma, np.exp(lw).T)
@@ -133,15 +134,13 @@ def find_outliers(residuals, r_loo, threshold, *, max_outliers=None):
 
 def _psis_residuals(y, mu, sigma, loglik):
     """``residuals(flagged)`` of :func:`find_outliers` by PSIS (any likelihood and forward model)."""
-    import arviz as az
-
     sigma = np.broadcast_to(sigma, mu.shape)
 
     def fn(flagged):
         base = loglik[:, flagged].sum(axis=1)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            lw, _ = az.psislw(-(base[None, :] + loglik.T))
+            lw, _ = psislw(-(base[None, :] + loglik.T))
         return _weighted_residuals(y, mu, sigma, np.exp(lw).T)
 
     return fn

@@ -23,15 +23,14 @@ from numpyro.infer import MCMC, NUTS
 
 from stiffbayes._traces import traced
 from stiffbayes.errors import ConfigurationError
-from stiffbayes.inference.laplace import laplace_fit
 from stiffbayes.inference.potential import (
-    _TOOLS,
     LATENT_SITES,
     _add_load_scale,
+    _defer_tools,
     _initial_point,
     _jitter,
     _model_info,
-    _tools_key,
+    _tools,
 )
 from stiffbayes.kinematics._native import TARGET as _NATIVE_TARGET
 from stiffbayes.kinematics._native import available as _native_available
@@ -49,10 +48,9 @@ def _nuts_runner(tools_key, num_samples, num_warmup, dense_mass, target_accept_p
     """
     from numpyro.infer.hmc import hmc
 
-    tools = _TOOLS[tools_key]
-    init_kernel, sample_kernel = hmc(potential_fn_gen=tools["pe_gen"], algo="NUTS")
-
     def one(design, prior, u0, rng):
+        # the tools only now, when the driver is traced (a warm process loads it from disk)
+        init_kernel, sample_kernel = hmc(potential_fn_gen=_tools(tools_key)["pe_gen"], algo="NUTS")
         args, kw = (design, prior), {"observations": design.value}
         state = init_kernel(
             u0,
@@ -80,13 +78,28 @@ def _nuts_runner(tools_key, num_samples, num_warmup, dense_mass, target_accept_p
                   custom_calls=(_NATIVE_TARGET,), prepare=_native_available)
 
 
+def _constrain(design, prior, cfg, flat):
+    """The draws mapped to the constrained space (numpyro's postprocess), as a traced program.
+
+    numpyro's ``initialize_model`` (what :func:`_model_info` calls, ~1 s of Python) runs
+    only when the program is traced, i.e. once per machine and version, not in every fit.
+    """
+    key = _defer_tools(design, prior, cfg)
+
+    def fn(d, p, z):
+        tools = _tools(key)
+        return tools["constrain_batch"](d, p, tools["ravel_batch"](z))
+
+    return traced("nuts_constrain", fn, static=(key,), custom_calls=(_NATIVE_TARGET,), prepare=_native_available)(
+        design, prior, flat)
+
+
 def _nuts(design, prior, cfg, num_chains, num_samples, num_warmup, seed, progress, *, chain_method="vectorized",
           dense_mass=True, target_accept_prob=0.8, max_tree_depth=10):
     if chain_method != "vectorized":
         return _nuts_mcmc(design, prior, cfg, num_chains, num_samples, num_warmup, seed, progress, chain_method=chain_method,
                           dense_mass=dense_mass, target_accept_prob=target_accept_prob, max_tree_depth=max_tree_depth)
-    tools = _model_info(design, prior, cfg)
-    runner = _nuts_runner(_tools_key(design, prior, cfg), int(num_samples), int(num_warmup), bool(dense_mass),
+    runner = _nuts_runner(_defer_tools(design, prior, cfg), int(num_samples), int(num_warmup), bool(dense_mass),
                           float(target_accept_prob), int(max_tree_depth))
     init = _jitter(_add_load_scale(_initial_point(design, prior), design, cfg), num_chains, seed)
     keys = jax.random.split(jax.random.PRNGKey(seed), num_chains)
@@ -95,7 +108,7 @@ def _nuts(design, prior, cfg, num_chains, num_samples, num_warmup, seed, progres
         print(f"NUTS: {num_chains} chains x ({num_warmup} warmup + {num_samples} draws), vectorized ...", file=sys.stderr, flush=True)
     z, div, steps, eps = runner(design, prior, init, keys)
     flat = {k: v.reshape((num_chains * num_samples,) + v.shape[2:]) for k, v in z.items()}
-    cons = tools["constrain_batch"](design, prior, tools["ravel_batch"](flat))
+    cons = _constrain(design, prior, cfg, flat)
     samples = {k: np.asarray(v).reshape((num_chains, num_samples) + np.asarray(v).shape[1:]) for k, v in cons.items() if k in LATENT_SITES}
     if progress:
         print(f"NUTS: done in {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
@@ -128,6 +141,8 @@ def _nuts_mcmc(design, prior, cfg, num_chains, num_samples, num_warmup, seed, pr
 # ------------------------------------------------------------------------- emcee
 def _emcee(design, prior, cfg, num_chains, num_samples, num_warmup, seed, progress, *, nwalkers=None, moves=None):
     import emcee
+
+    from stiffbayes.inference.laplace import laplace_fit  # optimistix: imported only where a fit needs it
 
     tools = _model_info(design, prior, cfg)
     d = tools["dim"]

@@ -390,10 +390,12 @@ def design_rows(robot, sensor, q, wrench) -> np.ndarray:
     compilation per sensor type and bucket serves every campaign step.
     """
     global _DM_JIT
-    if _DM_JIT is None:
+    if _DM_JIT is None:  # a traced program: a warm process loads it from disk (stiffbayes._traces)
+        from stiffbayes._traces import traced
+        from stiffbayes.kinematics import _native
         from stiffbayes.mechanics.sensors import design_matrix
 
-        _DM_JIT = jax.jit(design_matrix)
+        _DM_JIT = traced("design_rows", design_matrix, custom_calls=(_native.TARGET,), prepare=_native.available)
     q = np.asarray(q, dtype=np.float64)
     wrench = np.asarray(wrench, dtype=np.float64)
     e = q.shape[0]

@@ -12,7 +12,13 @@ posterior group's attribute ``stiffbayes`` (a JSON string), so that
 equal-tailed interval [q_{(1-p)/2}, q_{(1+p)/2}] and the highest-density interval
 at probability p, the relative half-width (q_hi − q_lo) / (2 median) — the
 campaign's stopping quantity —, r_hat and the bulk/tail effective sample sizes
-(rank-normalised split R̂ and ESS, Vehtari et al. 2021), and the identified flag.
+(rank-normalised split R̂ and ESS, Vehtari et al. 2021,
+:mod:`~stiffbayes.inference.convergence`), and the identified flag.
+
+A fit hands over its draws as a :class:`~stiffbayes.inference.idata.Draws` (numpy
+groups): the summary and the netCDF file come from them, and the ArviZ object
+(:attr:`Posterior.idata`) is built on first use, so that a ``stiffbayes fit`` never
+imports ArviZ (issue 11). A posterior read back from a file holds an InferenceData.
 """
 
 from __future__ import annotations
@@ -22,7 +28,6 @@ import warnings
 from pathlib import Path
 from typing import NamedTuple
 
-import arviz as az
 import numpy as np
 import pandas as pd
 
@@ -86,7 +91,7 @@ class Posterior:
 
     Attributes
     ----------
-    idata : arviz.InferenceData
+    idata : arviz.InferenceData (built from the fit's draws on first access)
     method : str ("nuts", "emcee", "laplace", "exact-linear")
     robot : Robot or None (None when a reloaded file names a robot that cannot be found)
     sensors : dict name -> sensor
@@ -100,12 +105,15 @@ class Posterior:
 
     def __init__(self, idata, *, method, robot=None, sensors=None, prior=None, identified=None, robot_ref=None, info=None,
                  checks=None):
-        self.idata = idata
+        from stiffbayes.inference.idata import Draws
+
+        self._draws = idata if isinstance(idata, Draws) else None
+        self._idata = None if self._draws is not None else idata
         self.method = str(method)
         self.robot = robot
         self.sensors = dict(sensors or {})
         self.prior = prior
-        n = idata.posterior["log_k"].shape[-1]
+        n = self._post("log_k").shape[-1]
         self.identified = np.ones(n, bool) if identified is None else np.asarray(identified, bool).reshape(n)
         self.robot_ref = robot_ref if robot_ref is not None else (robot.name if robot is not None else None)
         self.info = dict(info or {})
@@ -114,19 +122,44 @@ class Posterior:
 
     # ----------------------------------------------------------------- draws
     @property
+    def idata(self):
+        """The ``arviz.InferenceData`` (built from the fit's draws on first access)."""
+        if self._idata is None:
+            self._idata = self._draws.to_inference_data()
+            self._sync_attrs()
+        return self._idata
+
+    @idata.setter
+    def idata(self, value) -> None:
+        self._idata, self._draws = value, None
+
+    def _post(self, name, group="posterior"):
+        """A variable of a group as a numpy array (chain, draw, ...), None where absent."""
+        if self._idata is None:
+            return self._draws.groups.get(group, {}).get(name)
+        if group not in self._idata.groups() or name not in getattr(self._idata, group):
+            return None
+        return np.asarray(getattr(self._idata, group)[name].values)
+
+    def _sensor_names(self) -> list:
+        if self._idata is None:
+            return [str(s) for s in self._draws.coords.get("sensor", [])]
+        return [str(s) for s in self._idata.posterior["sigma"].coords["sensor"].values]
+
+    @property
     def n_joints(self) -> int:
         """Number of joints n."""
-        return int(self.idata.posterior["log_k"].shape[-1])
+        return int(self._post("log_k").shape[-1])
 
     @property
     def num_chains(self) -> int:
         """Chains (walkers for emcee; 1 for iid methods)."""
-        return int(self.idata.posterior.sizes["chain"])
+        return int(self._post("log_k").shape[0])
 
     @property
     def num_draws(self) -> int:
         """Draws per chain."""
-        return int(self.idata.posterior.sizes["draw"])
+        return int(self._post("log_k").shape[1])
 
     @property
     def iid(self) -> bool:
@@ -135,7 +168,7 @@ class Posterior:
 
     def log_k_draws(self) -> np.ndarray:
         """All draws of log k, shape (S, n), S = chains × draws."""
-        a = np.asarray(self.idata.posterior["log_k"].values, dtype=np.float64)
+        a = np.asarray(self._post("log_k"), dtype=np.float64)
         return a.reshape(-1, a.shape[-1])
 
     def k_draws(self) -> np.ndarray:
@@ -144,27 +177,27 @@ class Posterior:
 
     def sigma_draws(self) -> dict:
         """Draws of each inferred σ: name -> (S,) [SI]."""
-        if "sigma" not in self.idata.posterior:
+        a = self._post("sigma")
+        if a is None:
             return {}
-        a = np.asarray(self.idata.posterior["sigma"].values)
         a = a.reshape(-1, a.shape[-1])
-        names = [str(s) for s in self.idata.posterior["sigma"].coords["sensor"].values]
+        names = self._sensor_names()
         return {nm: a[:, i] for i, nm in enumerate(names)}
 
     # --------------------------------------------------------------- summary
     def _mcmc_stats(self, var):
         """(r_hat, ess_bulk, ess_tail) per component of ``var``, NaN r_hat when iid."""
-        size = int(np.prod(self.idata.posterior[var].shape[2:]))
+        from stiffbayes.inference.convergence import ess_bulk, ess_tail, rhat
+
+        a = self._post(var)
+        size = int(np.prod(a.shape[2:]))
         if self.iid:
             s = float(self.num_chains * self.num_draws)
             return np.full(size, np.nan), np.full(size, s), np.full(size, s)
-        ds = self.idata.posterior[[var]]
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            rhat = np.asarray(az.rhat(ds)[var].values).reshape(-1) if self.num_chains > 1 else np.full(size, np.nan)
-            eb = np.asarray(az.ess(ds, method="bulk")[var].values).reshape(-1)
-            et = np.asarray(az.ess(ds, method="tail")[var].values).reshape(-1)
-        return rhat, eb, et
+            r = rhat(a).reshape(-1) if self.num_chains > 1 else np.full(size, np.nan)
+            return r, ess_bulk(a).reshape(-1), ess_tail(a).reshape(-1)
 
     def _interval_table(self, draws, prob):
         lo, hi = (1 - prob) / 2, (1 + prob) / 2
@@ -242,13 +275,14 @@ class Posterior:
         """
         rhat, eb, et = _stats if _stats is not None else self._mcmc_stats("log_k")
         div = None
-        if "sample_stats" in self.idata.groups() and "diverging" in self.idata.sample_stats:
-            div = int(np.asarray(self.idata.sample_stats["diverging"].values).sum())
+        d = self._post("diverging", "sample_stats")
+        if d is not None:
+            div = int(np.asarray(d).sum())
         msgs = []
         ess_min = min(ESS_MIN, 100 * self.num_chains)
         if not self.iid:
             extra = {}
-            if "sigma" in self.idata.posterior:
+            if self._post("sigma") is not None:
                 extra["sigma"] = self._mcmc_stats("sigma")
             all_r = np.concatenate([rhat] + [v[0] for v in extra.values()])
             all_eb = np.concatenate([eb] + [v[1] for v in extra.values()])
@@ -359,7 +393,10 @@ class Posterior:
         )
 
     def _sync_attrs(self) -> None:
-        self.idata.posterior.attrs["stiffbayes"] = self._meta_json()
+        if self._idata is None:
+            self._draws.attrs["stiffbayes"] = self._meta_json()
+        else:
+            self._idata.posterior.attrs["stiffbayes"] = self._meta_json()
 
     def to_netcdf(self, path) -> Path:
         """Write the posterior to a netCDF file atomically (temporary file + os.replace)."""
@@ -367,7 +404,7 @@ class Posterior:
         if not path.parent.exists():
             raise ConfigurationError(f"{path}: folder {path.parent} does not exist")
         self._sync_attrs()
-        atomic_write(path, self.idata.to_netcdf)
+        atomic_write(path, self._idata.to_netcdf if self._idata is not None else self._draws.write_netcdf)
         return path
 
     @classmethod
@@ -380,6 +417,8 @@ class Posterior:
         path = Path(path)
         if not path.exists():
             raise DataError(f"{path}: file not found")
+        import arviz as az
+
         try:
             idata = az.from_netcdf(path)
             idata.load() if hasattr(idata, "load") else None

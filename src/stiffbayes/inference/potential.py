@@ -128,6 +128,26 @@ def _model_info(design, prior, cfg):
 
 
 _TOOLS: dict = {}
+_MAKERS: dict = {}
+
+
+def _defer_tools(design, prior, cfg):
+    """The tools key of this layout, with the way to build its tools registered, not run.
+
+    A traced program (:mod:`stiffbayes._traces`) needs the tools only when it is traced,
+    once per machine and version; a warm process loads the program from disk and never
+    pays numpyro's ``initialize_model`` (~1 s). :func:`_tools` builds them on demand.
+    """
+    key = _tools_key(design, prior, cfg)
+    if key not in _TOOLS:
+        _MAKERS[key] = functools.partial(_model_info, design, prior, cfg)
+    return key
+
+
+def _tools(key):
+    """The tools of a key from :func:`_defer_tools` (or :func:`_model_info`), built if need be."""
+    tools = _TOOLS.get(key)
+    return tools if tools is not None else _MAKERS.pop(key)()
 
 
 # ------------------------------------------------------------------ initial point

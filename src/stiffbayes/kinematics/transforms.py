@@ -6,6 +6,7 @@ lengths in m.
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -46,38 +47,57 @@ def rot_axis(axis, angle):
     return jnp.eye(3) + s * k + (1.0 - c) * (k @ k)
 
 
+def _xp(*xs):
+    """numpy for concrete numpy/Python inputs, jax.numpy for JAX arrays and tracers.
+
+    Building a robot from its file makes a few fixed transforms; in NumPy they cost
+    microseconds, where each eager JAX operation of a new shape compiles (issue 11).
+    """
+    return jnp if any(isinstance(x, jax.Array) for x in xs) else np
+
+
 def _rot_elem(angle, i, j):
-    c, s = jnp.cos(angle), jnp.sin(angle)
+    xp = _xp(angle)
+    angle = xp.asarray(angle, dtype=xp.float64)
+    c, s = xp.cos(angle), xp.sin(angle)
+    if xp is np:
+        r = np.broadcast_to(np.eye(3), np.shape(angle) + (3, 3)).copy()
+        r[..., i, i] = c
+        r[..., j, j] = c
+        r[..., i, j] = -s
+        r[..., j, i] = s
+        return r
     r = jnp.broadcast_to(jnp.eye(3), jnp.shape(angle) + (3, 3))
     r = r.at[..., i, i].set(c).at[..., j, j].set(c)
     return r.at[..., i, j].set(-s).at[..., j, i].set(s)
 
 
 def rot_x(angle):
-    """Rotation about x by ``angle``."""
-    return _rot_elem(jnp.asarray(angle, dtype=jnp.float64), 1, 2)
+    """Rotation about x by ``angle`` (a NumPy array for NumPy input, else a JAX array)."""
+    return _rot_elem(angle, 1, 2)
 
 
 def rot_y(angle):
-    """Rotation about y by ``angle``."""
-    return _rot_elem(jnp.asarray(angle, dtype=jnp.float64), 2, 0)
+    """Rotation about y by ``angle`` (a NumPy array for NumPy input, else a JAX array)."""
+    return _rot_elem(angle, 2, 0)
 
 
 def rot_z(angle):
-    """Rotation about z by ``angle``."""
-    return _rot_elem(jnp.asarray(angle, dtype=jnp.float64), 0, 1)
+    """Rotation about z by ``angle`` (a NumPy array for NumPy input, else a JAX array)."""
+    return _rot_elem(angle, 0, 1)
 
 
 def homogeneous(rotation, position):
-    """4x4 transform [[R, p], [0, 1]] from a 3x3 rotation and a 3-vector."""
-    rotation = jnp.asarray(rotation)
-    position = jnp.asarray(position)
-    batch = jnp.broadcast_shapes(rotation.shape[:-2], position.shape[:-1])
-    top = jnp.concatenate(
-        [jnp.broadcast_to(rotation, batch + (3, 3)), jnp.broadcast_to(position, batch + (3,))[..., None]], -1
+    """4x4 transform [[R, p], [0, 1]] from a 3x3 rotation and a 3-vector (NumPy in, NumPy out)."""
+    xp = _xp(rotation, position)
+    rotation = xp.asarray(rotation)
+    position = xp.asarray(position)
+    batch = np.broadcast_shapes(rotation.shape[:-2], position.shape[:-1])
+    top = xp.concatenate(
+        [xp.broadcast_to(rotation, batch + (3, 3)), xp.broadcast_to(position, batch + (3,))[..., None]], -1
     )
-    bottom = jnp.broadcast_to(jnp.array([0.0, 0.0, 0.0, 1.0]), batch + (1, 4))
-    return jnp.concatenate([top, bottom], -2)
+    bottom = xp.broadcast_to(xp.array([0.0, 0.0, 0.0, 1.0]), batch + (1, 4))
+    return xp.concatenate([top, bottom], -2)
 
 
 def translation(x=0.0, y=0.0, z=0.0):
@@ -97,7 +117,8 @@ def inverse(t):
 
 def rpy_to_matrix(rpy):
     """Roll-pitch-yaw (fixed axes x, y, z): R = Rz(yaw) Ry(pitch) Rx(roll) (URDF convention)."""
-    rpy = jnp.asarray(rpy, dtype=jnp.float64)
+    xp = _xp(rpy)
+    rpy = xp.asarray(rpy, dtype=xp.float64)
     return rot_z(rpy[..., 2]) @ rot_y(rpy[..., 1]) @ rot_x(rpy[..., 0])
 
 

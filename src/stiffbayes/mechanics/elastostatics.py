@@ -40,7 +40,6 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optimistix as optx
 
 from stiffbayes.errors import ConfigurationError
 from stiffbayes.kinematics.chain import fk, jacobian_base, joint_frames
@@ -254,6 +253,8 @@ def load_torques(robot, q, load, *, gravity=True):
 
 # ---------------------------------------------------------------- exact equilibrium
 def _exact_single(robot, q, force, offset, k, dq0, gravity, rtol, atol, max_steps):
+    import optimistix as optx  # here, not at the top: the gravity torques of every fit need this module, not the solver
+
     def residual(dq, _):
         return dq - _load_torque_single(robot, q + dq, force, offset, gravity) / k
 
