@@ -221,7 +221,8 @@ def design_matrices(robot, sensors, q, loads, *, whiten: bool = True):
     return np.asarray(h)
 
 
-_whitened_design_jit = eqx.filter_jit(_whitened_design)
+# a traced program: a warm process loads it from disk instead of tracing the kinematics (stiffbayes._traces)
+_whitened_design_jit = traced("whitened-design", _whitened_design, custom_calls=(_NATIVE_TARGET,), prepare=_native_available)
 
 
 # ======================================================= small dense algebra

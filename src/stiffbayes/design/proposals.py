@@ -33,7 +33,6 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optimistix as optx
 
 from stiffbayes.design import criteria as _criteria
 from stiffbayes.design.criteria import (  # noqa: F401  (re-exported through __all__)
@@ -237,6 +236,8 @@ class OfflineDesign:
 # ================================================================= refinement
 def _refine_solver():
     """The optimistix minimiser of :func:`refine` (BFGS with a backtracking line search)."""
+    import optimistix as optx  # here: only tracing the refinement needs it (a warm process loads the program)
+
     return optx.BFGS(rtol=1e-8, atol=1e-8)
 
 
@@ -253,6 +254,8 @@ def _refine_kernel(kind: str, robot, sensors: tuple, force, offset, ctx: _Contex
 
         def objective(u, _):
             return -score(lo_c + width * jax.nn.sigmoid(u), l) / scale
+
+        import optimistix as optx
 
         sol = optx.minimise(objective, _refine_solver(), u0, max_steps=max_steps, throw=False)
         return lo_c + width * jax.nn.sigmoid(sol.value)
