@@ -17,6 +17,7 @@ import socket
 import subprocess
 import sys
 import time
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -160,6 +161,27 @@ def test_campaign_run_and_resume_in_the_fleet_store_through_the_cli(url, tmp_pat
     assert pgs[3][1] == lite[3][1]
     assert [(f["step"], f["method"], f["summary"]) for f in pgs[4]] == [(f["step"], f["method"], f["summary"]) for f in lite[4]]
     assert pgs[4][-1]["posterior"] is not None and lite[4][-1]["posterior"] is not None  # netCDF bytes, stored whole
+    # export and report read the fleet store's campaign as they read the file: the same table,
+    # the same sidecar; the password given on the command line is never shown
+    secret = url.replace("postgresql://postgres@", "postgresql://postgres:pw-s3cret@") + "?campaign=ur5-a-1"
+    assert secret != url
+    for name, src in (("lite", tmp_path / "local.db"), ("pg", secret)):
+        code, out, err = _cli(["campaign", "export", src, "--out", tmp_path / f"{name}.csv"], capsys)
+        assert code == 0 and "pw-s3cret" not in out + err, err
+        code, out, err = _cli(["report", src, "--out", tmp_path / f"{name}.html"], capsys)
+        assert code == 0 and "pw-s3cret" not in out + err, err
+    pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "pg.csv"), pd.read_csv(tmp_path / "lite.csv"))
+    assert len(pd.read_csv(tmp_path / "pg.csv")) == 9
+    assert tomllib.loads((tmp_path / "pg.toml").read_text()) == tomllib.loads((tmp_path / "lite.toml").read_text())
+    html = (tmp_path / "pg.html").read_text()
+    assert "pw-s3cret" not in html and "campaign=ur5-a-1" in html and "status <b>finished</b>" in html and "3 measured experiments" in html
+    lite_html = (tmp_path / "lite.html").read_text()
+    assert html.count("<tr") == lite_html.count("<tr") > 9  # the same tables (summary, experiments, readings)
+    # a fleet store URL without its campaign: one line, nothing written
+    code, out, err = _cli(["campaign", "export", url, "--out", tmp_path / "none.csv"], capsys)
+    assert code == 2 and err.count("\n") == 1 and "name the campaign" in err and not (tmp_path / "none.csv").exists()
+    code, out, err = _cli(["report", f"{url}?campaign=nope", "--out", tmp_path / "none.html"], capsys)
+    assert code == 2 and err.count("\n") == 1 and "no campaign 'nope'" in err and not (tmp_path / "none.html").exists()
 
 
 def _sqlite_store(path: Path, n: int, seed: int) -> None:
@@ -269,6 +291,66 @@ def test_campaign_processes_on_three_robots_killed_and_resumed(pg, tmp_path, tmp
     assert res["total_kills"] >= 2 and res["total_reported_committed"] >= 3 * 9
     # several campaign processes on several robots wrote at once
     assert res["max_processes_alive_together"] == 3 and res["all_committing_together_s"] > 0
+
+
+SIMULATE = ["fleet", "simulate", "--robots", "2", "--seed", "4", "--target", "0.01", "--max-experiments", "4"]
+
+
+def test_fleet_simulate_into_the_fleet_store_killed_resumed_and_rerun(url, tmp_path, tmp_path_factory, capsys):
+    # `fleet simulate --store URL`: SIGKILLed during its second robot's campaign, run again
+    # (that campaign is resumed, the first kept), run a third time (both kept): every
+    # robot, campaign and reading is there once
+    argv = SIMULATE + ["--store", url, "--out", str(tmp_path / "sim")]
+    proc = subprocess.Popen([sys.executable, "-m", "stiffbayes", *argv], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=cache_env(tmp_path_factory))
+    t0, killed_at = time.monotonic(), None
+    try:
+        while proc.poll() is None and time.monotonic() - t0 < 240:
+            with FleetStore.connect(url) as f:
+                c = f.campaigns()
+            second = c[c.name == "ur5-s4-01_v0"]
+            if len(second) and second.n_measured.iloc[0] >= 1:
+                proc.send_signal(signal.SIGKILL)
+                killed_at = int(second.n_measured.iloc[0])
+                break
+            time.sleep(0.05)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait()
+    assert killed_at is not None, proc.stderr.read()[-2000:]
+    with FleetStore.connect(url) as f:
+        c = f.campaigns()
+    assert list(c.status) == ["finished", "running"] and int(c.n_measured.iloc[1]) < 4  # killed mid-campaign
+    t1 = time.monotonic()
+    while True:  # the server drops the killed session's robot lock
+        try:
+            with locate(f"{url}?serial=ur5-s4-01").session():
+                break
+        except StoreError:
+            assert time.monotonic() - t1 < 10
+            time.sleep(0.1)
+    code, out, err = _cli(argv, capsys)
+    assert code == 0, err
+    assert "ur5-s4-00 visit 0 (t = 0.00 y): 4 experiments (kept)" in out and "ur5-s4-01 visit 0 (t = 0.00 y): 4 experiments (resumed)" in out
+    code, out, err = _cli(argv, capsys)
+    assert code == 0 and out.count("(kept)") == 2 and "(resumed)" not in out, err
+    with FleetStore.connect(url) as f:
+        robots, camps = f.robots(), f.campaigns()
+        tables = {name: f.readings_table(name)[0] for name in camps.name}
+        with f.open_campaign("ur5-s4-01_v0") as st:
+            exps, fits = st.experiments(), st.fits()
+    assert list(robots.serial) == ["ur5-s4-00", "ur5-s4-01"] and list(robots.n_campaigns) == [1, 1]
+    assert list(camps.name) == ["ur5-s4-00_v0", "ur5-s4-01_v0"] and list(camps.status) == ["finished", "finished"]
+    assert list(camps.n_measured) == [4, 4] and camps.n_readings.iloc[0] == camps.n_readings.iloc[1] > 0
+    for name, t in tables.items():
+        assert not t.duplicated(["experiment", "sensor", "component"]).any(), name
+        assert t.experiment.nunique() == 4
+    assert exps.experiment.is_unique and (exps.status == "measured").sum() == 4
+    assert sum(f["posterior"] is not None for f in fits) == 1  # one final fit: the reruns added none
+    man = __import__("json").loads((tmp_path / "sim" / "fleet.json").read_text())
+    assert [(c["robot_id"], c["visit"], c["experiments"]) for c in man["campaigns"]] == [("ur5-s4-00", 0, 4), ("ur5-s4-01", 0, 4)]
+    assert [r["robot_id"] for r in man["robots"]] == ["ur5-s4-00", "ur5-s4-01"]
 
 
 def test_a_password_in_a_campaign_file_is_refused(tmp_path, capsys):

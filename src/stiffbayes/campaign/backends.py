@@ -103,9 +103,9 @@ def check_store_drivers(store_path) -> None:
     (:func:`stiffbayes.hardware.drivers.check_stored_drivers`). A store without a
     campaign passes (its readers say what is missing).
     """
-    from stiffbayes.campaign.store import CampaignStore
+    from stiffbayes.campaign.store import open_campaign_store
 
-    with CampaignStore(store_path, create=False) as st:
+    with open_campaign_store(store_path, create=False) as st:  # a file, or a fleet store location
         if not st.has_campaign():
             return
         camp = st.campaign()

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from stiffbayes.campaign.store import CampaignStore
+from stiffbayes.campaign.store import open_campaign_store
 
 __all__ = ["export_table"]
 
@@ -20,7 +20,8 @@ def export_table(store_path, out) -> tuple[Path, Path]:
 
     Parameters
     ----------
-    store_path : the campaign store
+    store_path : the campaign store: a file, or a store location object (a campaign of a
+        fleet store on PostgreSQL, :func:`stiffbayes.campaign.store.open_campaign_store`)
     out : the table path (``.csv`` or ``.parquet``); the sidecar TOML goes beside it
         (``data.csv`` -> ``data.toml``, :func:`stiffbayes.data.sidecar.sidecar_path`).
 
@@ -38,7 +39,7 @@ def export_table(store_path, out) -> tuple[Path, Path]:
     from stiffbayes.mechanics.sensors import sensor_from_dict
 
     where = str(store_path)
-    with CampaignStore(store_path, create=False) as store:
+    with open_campaign_store(store_path, create=False) as store:
         frame, sidecar = store.readings_table()
     if frame["sigma"].isna().all():
         frame = frame.drop(columns=["sigma"])

@@ -63,17 +63,32 @@ def _is_sqlite(path: Path) -> bool:
         return False
 
 
-def load_source(source, store=None):
-    """Resolve a report source into (posterior, store path or None).
+def _store_arg(store):
+    """A store argument as given: None, a store location object (a campaign of a fleet
+    store, which opens itself: :func:`stiffbayes.campaign.store.open_campaign_store`), or a path."""
+    if store is None or _is_location(store):
+        return store
+    return Path(store)
 
-    ``source``: a Posterior, a CampaignResult, a ``.nc`` path, or a store path.
+
+def _is_location(x) -> bool:
+    return hasattr(x, "open") and hasattr(x, "session")
+
+
+def load_source(source, store=None):
+    """Resolve a report source into (posterior, store or None).
+
+    ``source``: a Posterior, a CampaignResult, a ``.nc`` path, a store path, or a store
+    location object (a campaign of a fleet store on PostgreSQL); ``store`` likewise.
     """
     from stiffbayes.inference.posterior import Posterior
 
     if hasattr(source, "posterior") and hasattr(source, "store_path"):  # CampaignResult
-        return source.posterior, Path(source.store_path) if store is None else Path(store)
+        return source.posterior, _store_arg(source.store_path if store is None else store)
     if isinstance(source, Posterior):
-        return source, None if store is None else Path(store)
+        return source, _store_arg(store)
+    if _is_location(source):
+        return _posterior_from_store(source), source
     if not isinstance(source, (str, os.PathLike)):
         raise ConfigurationError(f"argument 'source': expected a Posterior, a .nc file or a store, got {type(source).__name__}")
     p = Path(source)
@@ -81,14 +96,14 @@ def load_source(source, store=None):
         raise DataError(f"{p}: file not found")
     if _is_sqlite(p):
         return _posterior_from_store(p), p
-    return Posterior.from_netcdf(p), None if store is None else Path(store)
+    return Posterior.from_netcdf(p), _store_arg(store)
 
 
-def _posterior_from_store(path: Path):
-    from stiffbayes.campaign.store import CampaignStore
+def _posterior_from_store(path):
+    from stiffbayes.campaign.store import open_campaign_store
     from stiffbayes.inference.posterior import Posterior
 
-    with CampaignStore(path, create=False) as st:
+    with open_campaign_store(path, create=False) as st:
         fits = [f for f in st.fits() if f["posterior"] is not None or f["posterior_path"]]
         frame, side = st.readings_table()
     fits.sort(key=lambda f: (f["step"], f["method"] != "laplace", f["created"]))
@@ -331,9 +346,9 @@ def _img(b64: str, alt: str) -> str:
 
 
 def _store_parts(store_path):
-    from stiffbayes.campaign.store import CampaignStore
+    from stiffbayes.campaign.store import open_campaign_store
 
-    with CampaignStore(store_path, create=False) as st:
+    with open_campaign_store(store_path, create=False) as st:
         camp = st.campaign()
         exps = st.experiments()
         fits = st.fits()

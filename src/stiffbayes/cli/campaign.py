@@ -4,6 +4,9 @@
 - ``stiffbayes campaign resume STORE [--armed] [--allow-driver M:F | --rig RIG.toml]``
 - ``stiffbayes campaign export STORE --out data.csv``
 - ``stiffbayes report post.nc|store.db --out report.html``
+
+(STORE: a file, or a fleet store URL ``postgresql://...?campaign=NAME``, for resume,
+export and report alike.)
 - ``stiffbayes demo [--seed S] [--out DIR] [--realistic]``
 
 Errors a user can cause end in one line on stderr with exit status 2 (``cli.main``).
@@ -51,10 +54,13 @@ _ALLOW_HELP = ("a raw 'module:callable' force-rig driver the rig names, allowed 
                "development; installed drivers are named by their entry point); repeatable")
 
 
-def _check_store(path: Path) -> None:
+def _check_store(path) -> None:
     """Refuse a campaign store naming a driver nobody installed or allowed (imports nothing)."""
     from stiffbayes.campaign.backends import check_store_drivers
 
+    if not isinstance(path, Path):  # a fleet store location: it opens itself (or says what is missing)
+        check_store_drivers(path)
+        return
     try:
         with open(path, "rb") as f:
             is_store = f.read(16) == b"SQLite format 3\x00"
@@ -154,25 +160,28 @@ def resume_cmd(
 
 @campaign_app.command("export")
 def export_cmd(
-    store: Path = typer.Argument(..., help="the campaign store"),
+    store: str = typer.Argument(..., help="the campaign store (a file, or a fleet store URL postgresql://...?campaign=NAME)"),
     out: Path = typer.Option(..., "--out", help="table to write (.csv or .parquet); the sidecar .toml goes beside it"),
 ) -> None:
     """Export the measurement table (DESIGN §7) of a store, with its sidecar."""
-    _check_store(store)
+    loc = _store_location(store)
+    _check_store(loc)
     from stiffbayes.campaign.export import export_table
 
-    table, side = export_table(store, out)
+    table, side = export_table(loc, out)
     typer.echo(f"wrote {table} and {side}")
 
 
 def report_cmd(
-    source: Path = typer.Argument(..., help="posterior .nc file or campaign store"),
+    source: str = typer.Argument(..., help="posterior .nc file, campaign store, or fleet store URL postgresql://...?campaign=NAME"),
     out: Path = typer.Option(..., "--out", help="HTML file to write"),
-    store: Optional[Path] = typer.Option(None, "--store", help="the campaign store of a .nc posterior (poses, history, data)"),
+    store: Optional[str] = typer.Option(None, "--store", help="the campaign store of a .nc posterior (poses, history, data): "
+                                        "a file or a fleet store URL"),
     prob: float = typer.Option(0.95, "--prob", help="probability of the credible intervals"),
     title: Optional[str] = typer.Option(None, "--title", help="report title"),
 ) -> None:
     """Write the self-contained HTML report of a posterior or a campaign store."""
+    source, store = _store_location(source), _store_location(store)
     for p in (source, store):
         if p is not None:
             _check_store(p)

@@ -56,7 +56,8 @@ def _print_population(pop, echo=typer.echo) -> None:
 def simulate_cmd(
     robots: int = typer.Option(12, "--robots", help="robots to draw from the hidden population"),
     out: Path = typer.Option(..., "--out", help="folder of the SQLite stores and of fleet.json (the truth)"),
-    store: Optional[str] = typer.Option(None, "--store", help="a fleet store URL postgresql://... to run the campaigns into instead"),
+    store: Optional[str] = typer.Option(None, "--store", help="a fleet store URL postgresql://... to run the campaigns into instead "
+                                        "(run again, it keeps the campaigns finished there and resumes the others)"),
     seed: int = typer.Option(0, "--seed", help="seed of the population, the robots and the noise"),
     spread: float = typer.Option(0.15, "--spread", help="relative spread of k between robots"),
     age: int = typer.Option(0, "--age", help="how many robots age (the first N)"),
@@ -82,7 +83,7 @@ def fit_cmd(
     out: Path = typer.Option(..., "--out", help="the population posterior (netCDF)"),
     which: str = typer.Option("first", "--which", help="first (each robot as delivered) | latest | all"),
     chains: int = typer.Option(4, "--chains"),
-    samples: int = typer.Option(1000, "--samples"),
+    samples: int = typer.Option(2000, "--samples"),
     warmup: int = typer.Option(1000, "--warmup"),
     seed: int = typer.Option(0, "--seed"),
 ) -> None:

@@ -102,7 +102,9 @@ def simulate_fleet(out_dir, *, n_robots: int = 12, seed: int = 0, spread: float 
     population : (μ, τ) to draw from instead of :func:`hidden_population` (``seed``)
     store_url : a fleet store ``postgresql://...`` (:mod:`stiffbayes.fleet.store_pg`): the campaigns go
         there (robot = its serial number, started = 2000-01-01 + the simulated time), the
-        manifest still to ``out_dir``
+        manifest still to ``out_dir``. A rerun (same seed and robots) keeps the campaigns
+        already finished there and resumes the unfinished ones (a killed run): nothing is
+        added twice, in the store or in the manifest
     progress : callable(str) told about each campaign, or None
 
     Returns
@@ -146,8 +148,8 @@ def simulate_fleet(out_dir, *, n_robots: int = 12, seed: int = 0, spread: float 
         rid = f"{prefix}-{r:02d}"
         aged = r < int(n_aged)
         joint = (int(aged_joint) if aged_joint is not None else int(rng.integers(1, n + 1))) if aged else None
-        manifest["robots"].append({"robot_id": rid, "model": model, "log_k": log_k[r].tolist(), "aged_joint": joint,
-                                   "loss": float(loss) if aged else 0.0, "years": float(years)})
+        _put(manifest["robots"], {"robot_id": rid, "model": model, "log_k": log_k[r].tolist(), "aged_joint": joint,
+                                  "loss": float(loss) if aged else 0.0, "years": float(years)}, ("robot_id",))
         for v, t in enumerate(times):
             k = np.exp(log_k[r])
             if aged:
@@ -155,14 +157,48 @@ def simulate_fleet(out_dir, *, n_robots: int = 12, seed: int = 0, spread: float 
             store = _store_for(out, store_url, rid, model, v, t)
             cfg = campaign_config(rig, k, noise_seed=int(seed) * 100003 + r * 101 + v, seed=int(seed) * 1009 + r * 7 + v, prior=prior,
                                   target=target, max_experiments=max_experiments, final_method=final_method)
-            res = run_campaign(cfg, store, progress=False)
-            rec = {"robot_id": rid, "model": model, "time": float(t), "store": getattr(store, "name", str(store)), "visit": v, "experiments": int(res.n_experiments),
-                   "reached_target": bool(res.reached_target), "truth": {"k_true": k.tolist(), "aged_joint": joint}}
-            manifest["campaigns"].append(rec)
+            n_exp, reached, how = _run_or_resume(cfg, store)
+            rec = {"robot_id": rid, "model": model, "time": float(t), "store": getattr(store, "name", str(store)), "visit": v, "experiments": n_exp,
+                   "reached_target": reached, "truth": {"k_true": k.tolist(), "aged_joint": joint}}
+            _put(manifest["campaigns"], rec, ("robot_id", "visit"))
             _write_manifest(man_path, manifest)
             if progress is not None:
-                progress(f"{rid} visit {v} (t = {t:.2f} y): {res.n_experiments} experiments -> {store}")
+                progress(f"{rid} visit {v} (t = {t:.2f} y): {n_exp} experiments{'' if how == 'run' else f' ({how})'} -> {store}")
     return manifest
+
+
+def _put(rows: list, row: dict, key: tuple) -> None:
+    """Replace the row with the same ``key`` values in ``rows`` (a rerun of the same fleet), else append."""
+    for i, old in enumerate(rows):
+        if all(old.get(k) == row[k] for k in key):
+            rows[i] = row
+            return
+    rows.append(row)
+
+
+def _run_or_resume(cfg, store) -> tuple[int, bool, str]:
+    """Run one simulated campaign; in a fleet store, a campaign of that name already there is
+    kept when finished and resumed otherwise (a killed or repeated ``fleet simulate --store``
+    adds no campaign and no reading twice). Returns (measured experiments, target reached,
+    "run" | "resumed" | "kept")."""
+    from stiffbayes.campaign.loop import resume_campaign, run_campaign
+    from stiffbayes.campaign.results import target_reached
+
+    if hasattr(store, "open") and hasattr(store, "session"):  # a fleet store location (a Path has open() too)
+        with store.open(create=True) as st:
+            status = st.campaign()["status"] if st.has_campaign() else None
+            if status == "finished":
+                last = [f for f in st.fits() if f["posterior"] is not None or f["posterior_path"]][-1]
+                summ = last["summary"]
+                # the final fit's identified joints stand for the loop's identifiable ones
+                reached = target_reached(np.asarray(summ["rel_halfwidth"], float), np.flatnonzero(np.asarray(summ["identified"], bool)),
+                                         cfg.settings.target)
+                return int(last["n_experiments"]), bool(reached), "kept"
+        if status is not None:
+            res = resume_campaign(store, progress=False)
+            return int(res.n_experiments), bool(res.reached_target), "resumed"
+    res = run_campaign(cfg, store, progress=False)
+    return int(res.n_experiments), bool(res.reached_target), "run"
 
 
 def _store_for(out: Path, url, rid: str, model: str, visit: int, t: float):
