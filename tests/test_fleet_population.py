@@ -59,6 +59,53 @@ def test_population_recovered_from_synthetic_posteriors():
     assert np.all(ps > pop.flat("tau").mean(0)) and np.all(ps < 2.5 * tau)
 
 
+def _correlated_fleet(seed, R=12, tau=0.149, draws=4000, population="normal"):
+    """R robots whose campaigns measured log k with correlated Gaussian errors (sd 2-5 %, the
+    cross-joint correlations a rig's poses leave), each combined with the default prior.
+    ``population="t3"``: the robots' scores are Student-t with 3 degrees of freedom scaled to
+    unit variance (heavy tails: a robot or two unlike the fleet), which the model does not have."""
+    rng = np.random.default_rng(seed)
+    mu = np.log(UR5_NOMINAL) + 0.3 * rng.standard_normal(6)
+    z = rng.standard_normal((R, 6)) if population == "normal" else rng.standard_t(3, (R, 6)) / math.sqrt(3.0)
+    theta = mu + tau * z
+    m0, s0 = np.log(UR5_NOMINAL), math.log(10.0)
+    recs = []
+    for r in range(R):
+        a = rng.standard_normal((6, 6))
+        c = a @ a.T + 6 * np.eye(6)
+        d = rng.uniform(0.02, 0.05, 6) / np.sqrt(np.diag(c))
+        cov = c * np.outer(d, d)  # correlations up to ~0.6, sd 2-5 %
+        y = theta[r] + np.linalg.cholesky(cov) @ rng.standard_normal(6)
+        prec = np.linalg.inv(cov) + np.eye(6) / s0**2
+        v = np.linalg.inv(prec)
+        m = v @ (np.linalg.solve(cov, y) + m0 / s0**2)
+        recs.append(record_from_draws(f"ur5-{r:02d}", "ur5", 2020.0, m + rng.standard_normal((draws, 6)) @ np.linalg.cholesky(v).T))
+    return recs, mu
+
+
+@pytest.mark.parametrize("population", ["normal", "t3"])
+def test_default_sampler_converges_on_a_12_robot_fleet_and_covers_mu(population):
+    # the defaults (4 chains x (1000 + 2000) draws, every chain started near the robots' mean):
+    # r_hat < 1.01 and no divergence where 4 x 500 draws gave 1.005-1.015 (module docstring)
+    recs, mu = _correlated_fleet(11, population=population)
+    pop = fit_population(recs, seed=3)
+    assert pop.info["r_hat_max"] < 1.01 and pop.info["divergences"] == 0, pop.info
+    assert pop.info["ess_min"] > 1000 and pop.mu.shape == (4, 2000, 6)
+    lo, hi = pop.interval("mu")
+    covered = (lo <= mu) & (mu <= hi)
+    tlo, thi = pop.interval("tau")
+    if population == "normal":
+        assert covered.all(), (lo, mu, hi)
+        assert np.all((tlo <= 0.149) & (0.149 <= thi)), (tlo, thi)
+    else:
+        # heavy-tailed robots (not in the model): the sampler is as good, but the normal
+        # population's mean is pulled by the outlying robots: this seed misses joint 3's
+        # mu by 0.015 in log k (1.5 %, a tenth of its interval's width); the other five hold
+        assert covered.sum() == 5 and not covered[2], (lo, mu, hi)
+        assert mu[2] - lo[2] > -0.15 * (hi[2] - lo[2])
+        print("t3 population: tau intervals", np.round(tlo, 3), np.round(thi, 3))
+
+
 def test_the_model_is_non_centred():
     import jax
     from numpyro import handlers

@@ -7,8 +7,11 @@ Model (non-centred, fitted by NUTS, numpyro):
 
 with k_0 the model's ``nominal_stiffness``, s_0 = log 10 (the campaign's default prior
 width) and t_0 = 0.5 (a spread of a factor e^0.5 at one prior sd; robots of one model
-differ by percent to tens of percent). Each robot enters through the **likelihood its
-campaign measured**, in Gaussian (information) form:
+differ by percent to tens of percent). The τ prior is weak on purpose and harmless at
+12 robots: its 95 % mass lies below τ = 0.98 (a factor 2.7 between robots), and over the
+range 12 robots measured to 2–5 % leave for τ ≈ 0.15 (relative sd ≈ 1/√(2(R−1)) ≈ 21 %:
+0.12–0.19) its density changes by less than 5 %, so τ is the data's. Each robot enters
+through the **likelihood its campaign measured**, in Gaussian (information) form:
 
 .. math:: \log p(\text{data}_r \mid \theta_r) \approx \theta_r^\top h_r - \tfrac12 \theta_r^\top L_r \theta_r,
           \qquad L_r = \Sigma_r^{-1} - \Lambda_{0,r}, \quad h_r = \Sigma_r^{-1} m_r - \Lambda_{0,r} m_{0,r}
@@ -28,6 +31,16 @@ fleet store of thousands of campaigns fits in seconds), and NUTS then samples
 R·n + 2n parameters of a Gaussian-conditioned hierarchy, which mixes well
 non-centred. The readings model would differ only where a robot's likelihood is far
 from Gaussian (a campaign stopped after one or two experiments).
+
+Sampling: every chain starts near the robots' mean (μ = mean of the m_r, τ = 0.15,
+z ≈ 0); numpyro's default start, uniform(−2, 2) in the unconstrained space, left a chain
+stuck ~10 log-units away (r_hat 1.5 on two of the benchmark's first 11 seeds, a τ
+interval reaching 0.0005 on one, 7.2 on the other). With the robots measured to a few
+percent and τ ≈ 0.15, each z_r is pinned to (θ_r − μ)/τ: the z's move with τ together,
+and the ESS of τ and μ is about a quarter of the draws (≈ 400–600 of 4 × 500 draws, r_hat
+1.005–1.015 on the benchmark's seeds). The default 4 chains × (1000 warm-up + 2000) draws
+give ESS ≈ 2000 and r_hat < 1.005 (0 divergences) on them, in ~15 s; a dense mass matrix
+did not help (the correlation is not linear: divergences and no better r_hat).
 
 The predictive prior of a new robot of the model integrates over the posterior,
 log k_new,j = μ_j + τ_j ε; :meth:`PopulationPosterior.predictive` matches its first two
@@ -472,7 +485,7 @@ def _record_from_dict(d: dict) -> RobotRecord:
                        d.get("truth"))
 
 
-def fit_population(records, *, model: str | None = None, which: str = "first", num_warmup: int = 1000, num_samples: int = 1000,
+def fit_population(records, *, model: str | None = None, which: str = "first", num_warmup: int = 1000, num_samples: int = 2000,
                    num_chains: int = 4, seed: int = 0, mu_loc=None, mu_sd: float = MU_PRIOR_SD,
                    tau_scale: float = TAU_PRIOR_SCALE) -> PopulationPosterior:
     """Fit the population model (module docstring) by NUTS to one record per robot.
@@ -484,7 +497,8 @@ def fit_population(records, *, model: str | None = None, which: str = "first", n
     which : :func:`select_records` ("first" by default: the robots as delivered)
     mu_loc : (n,) centre of μ's prior (default: log of the model's ``nominal_stiffness``)
     mu_sd, tau_scale : widths of the priors of μ and τ
-    num_warmup, num_samples, num_chains, seed : NUTS (chains vectorised)
+    num_warmup, num_samples, num_chains, seed : NUTS (chains vectorised); the defaults give
+        r_hat < 1.01 on a 12-robot fleet (module docstring, "Sampling")
 
     Raises
     ------
