@@ -32,13 +32,13 @@ from stiffbayes.inference.model import Design, design_from_rows
 from stiffbayes.inference.models import check_model
 from stiffbayes.inference.posterior import Posterior
 from stiffbayes.inference.potential import (
-    _TOOLS,
     LATENT_SITES,
     _add_load_scale,
     _Config,
+    _constrain_flat,
+    _defer_tools,
     _initial_point,
-    _model_info,
-    _tools_key,
+    _tools,
 )
 from stiffbayes.inference.priors import Prior, prior_from_meta
 from stiffbayes.inference.psis import psislw
@@ -94,8 +94,7 @@ class LaplaceState(eqx.Module):
 
     def draws_map(self) -> dict:
         """The MAP in the constrained space."""
-        tools = _model_info(self.design, self.prior, self.cfg)
-        return {k: v[0] for k, v in tools["constrain_batch"](self.design, self.prior, self.u_map[None]).items()}
+        return {k: v[0] for k, v in _constrain_flat(self.design, self.prior, self.cfg, self.u_map[None]).items()}
 
     def posterior(self, *, log_likelihood: bool = False) -> Posterior:
         """The full :class:`Posterior` (InferenceData) of this approximation."""
@@ -109,12 +108,14 @@ class LaplaceState(eqx.Module):
 
 @functools.lru_cache(maxsize=None)
 def _laplace_core(tools_key, num_draws, max_steps, importance):
-    tools = _TOOLS[tools_key]
-    potential, constrain = tools["potential"], tools["constrain"]
-
     spread = PSIS_SPREAD if importance else 1.0
 
     def core(design, prior, u0, rng):
+        # the tools only now, when the program is traced (a warm process loads it from disk)
+        tools = _tools(tools_key)
+        potential, constrain = tools["potential"], tools["constrain"]
+        if isinstance(u0, dict):  # the starting point as sites (numpyro's layout is known only here)
+            u0 = tools["ravel"](u0)
         fn = lambda u, _: potential(design, prior, u)
         sol = optx.minimise(fn, optx.BFGS(rtol=1e-10, atol=1e-10), u0, max_steps=max_steps, throw=False)
         u = sol.value
@@ -156,14 +157,16 @@ def laplace_fit(design: Design, prior: Prior, *, num_draws: int = 4000, seed: in
     calibrated as it is and resampling would only add Monte-Carlo noise).
     """
     cfg = _cfg if _cfg is not None else _Config(likelihood, forward, load_scale_sd, 4.0)
-    tools = _model_info(design, prior, cfg)
+    key = _defer_tools(design, prior, cfg)
     if max_steps is None:
         max_steps = 256 if cfg.model_name == "vjm" and not cfg.nuisance else MODEL_MAX_STEPS
     if u0 is None:
-        u0 = tools["ravel"](_add_load_scale(_initial_point(design, prior), design, cfg))
+        u0 = {k: jnp.asarray(v) for k, v in _add_load_scale(_initial_point(design, prior), design, cfg).items()}
+    else:
+        u0 = jnp.asarray(u0)
     use_is = bool(design.infer_names) if importance is None else bool(importance)
-    core = _laplace_core(_tools_key(design, prior, cfg), int(num_draws), int(max_steps), use_is)
-    u, cov, draws, ok, steps, pe, log_w = core(design, prior, jnp.asarray(u0), jax.random.PRNGKey(seed))
+    core = _laplace_core(key, int(num_draws), int(max_steps), use_is)
+    u, cov, draws, ok, steps, pe, log_w = core(design, prior, u0, jax.random.PRNGKey(seed))
     khat = ess = None
     if use_is:
         draws, khat, ess = _psis_resample(draws, np.asarray(log_w), seed)

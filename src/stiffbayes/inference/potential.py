@@ -150,6 +150,17 @@ def _tools(key):
     return tools if tools is not None else _MAKERS.pop(key)()
 
 
+def _constrain_flat(design, prior, cfg, u):
+    """Raveled unconstrained points (S, d) mapped to the constrained sites, as a traced program."""
+    from stiffbayes._traces import traced
+    from stiffbayes.kinematics import _native
+
+    key = _defer_tools(design, prior, cfg)
+    program = traced("constrain-flat", lambda d, p, uu: _tools(key)["constrain_batch"](d, p, uu), static=(key,),
+                     custom_calls=(_native.TARGET,), prepare=_native.available)
+    return program(design, prior, u)
+
+
 # ------------------------------------------------------------------ initial point
 def _initial_point(design: Design, prior: Prior):
     """A data-informed starting point (numpy): regularised LS in the compliances.
