@@ -12,7 +12,10 @@ the first pass filled (warm):
 - ``stiffbayes demo --seed 0``
 
 and, for reference, the same commands with the cache off (``STIFFBAYES_CACHE=0``) when
-``--with-off`` is given. The table (``simulate``) is made once before timing.
+``--with-off`` is given. Warm commands run ``--repeat`` times (default 3) and report the
+median (all runs are in the JSON). ``demo-empty`` is the demo alone on a cache folder of
+its own, empty: the cold demo a new user meets (the pass's "cold" demo runs after the
+cold fit and design, which share executables with it); the cold-demo target is judged on it. The table (``simulate``) is made once before timing.
 Targets (issue 11, 2-core CPU): warm fit nuts <= 3 s, warm design <= 2 s, warm demo
 <= 25 s, cold demo <= 60 s, ``--help`` <= 1 s.
 
@@ -36,7 +39,7 @@ ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "experiments" / "results"
 EXE = str(Path(sys.executable).with_name("stiffbayes"))
 TARGETS = {"help": ("warm", 1.0), "fit-nuts": ("warm", 3.0), "design": ("warm", 2.0), "demo": ("warm", 25.0),
-           "demo-cold": ("cold", 60.0)}
+           "demo-empty": ("cold", 60.0)}
 
 
 def _run(args, env, cwd) -> tuple[float, str]:
@@ -55,8 +58,10 @@ def _entries(cache: Path) -> int:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--with-off", action="store_true", help="also time every command with STIFFBAYES_CACHE=0")
+    ap.add_argument("--repeat", type=int, default=3, help="warm runs of each command (the median is reported)")
     ap.add_argument("--out", default=str(RESULTS / "startup_benchmark.json"))
     args = ap.parse_args(argv)
+    load_start = os.getloadavg()
     work = Path(tempfile.mkdtemp(prefix="sb-startup-"))
     cache = work / "cache"
     env = dict(os.environ, STIFFBAYES_CACHE_DIR=str(cache), PYTHONUNBUFFERED="1")
@@ -77,26 +82,34 @@ def main(argv=None) -> int:
     for phase, e in (("cold", env), ("warm", env)) + ((("off", off),) if args.with_off else ()):
         for name, cmd in commands.items():
             before = _entries(cache)
-            dt, _ = _run(cmd, e, work)
+            times = [_run(cmd, e, work)[0] for _ in range(1 if phase == "cold" else max(1, args.repeat))]
+            dt = float(sorted(times)[len(times) // 2])
             rows.setdefault(name, {})[phase] = round(dt, 2)
+            if len(times) > 1:
+                rows[name][f"{phase}_runs"] = [round(t, 2) for t in times]
             if phase != "off":
                 rows[name][f"{phase}_new_cache_files"] = _entries(cache) - before
-            print(f"{phase:5s} {name:12s} {dt:7.2f} s", flush=True)
+            print(f"{phase:5s} {name:12s} {dt:7.2f} s" + (f"  (runs {', '.join(f'{t:.2f}' for t in times)})" if len(times) > 1 else ""),
+                  flush=True)
+    empty = work / "cache-empty"
+    dt, _ = _run(commands["demo"][:-1] + [str(work / "demo-empty")], dict(env, STIFFBAYES_CACHE_DIR=str(empty)), work)
+    rows["demo-empty"] = {"cold": round(dt, 2), "cold_new_cache_files": _entries(empty)}
+    print(f"cold  {'demo-empty':12s} {dt:7.2f} s  ({_entries(empty)} cache files)", flush=True)
     checks = {}
     for key, (phase, limit) in TARGETS.items():
-        name = key.replace("-cold", "")
+        name = key
         value = rows[name][phase]
         checks[key] = {"phase": phase, "seconds": value, "target_s": limit, "met": bool(value <= limit)}
     print()
     print(f"{'command':12s} {'cold [s]':>9s} {'warm [s]':>9s}" + (f" {'off [s]':>9s}" if args.with_off else ""))
     for name, r in rows.items():
-        print(f"{name:12s} {r['cold']:9.2f} {r['warm']:9.2f}" + (f" {r['off']:9.2f}" if args.with_off else ""))
+        print(f"{name:12s} {r['cold']:9.2f} {r.get('warm', float('nan')):9.2f}" + (f" {r.get('off', float('nan')):9.2f}" if args.with_off else ""))
     print()
     for key, c in checks.items():
         print(f"target {key:10s} {c['seconds']:6.2f} s <= {c['target_s']:5.1f} s : {'met' if c['met'] else 'MISSED'}")
     out = {
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
-                    "load_avg": os.getloadavg()},
+                    "load_avg_start": load_start, "load_avg": os.getloadavg()},
         "cache_files": _entries(cache),
         "cache_bytes": sum(f.stat().st_size for f in cache.rglob("*") if f.is_file()),
         "seconds": rows,

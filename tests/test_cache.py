@@ -159,3 +159,33 @@ def test_cache_info_and_clear(tmp_path):
     assert p.returncode == 0
     info = json.loads(subprocess.run([EXE, "cache", "info", "--json"], env=off, capture_output=True, text=True).stdout)
     assert not info["enabled"] and info["entries"] == 0
+
+
+def test_memo_is_keyed_by_content_and_survives_a_damaged_file(monkeypatch, tmp_path):
+    """_traces.memo: the same facts are computed once, a changed argument is a new key, a damaged file is recomputed."""
+    from stiffbayes import _traces
+
+    monkeypatch.setenv("STIFFBAYES_CACHE_DIR", str(tmp_path / "c"))
+    monkeypatch.delenv("STIFFBAYES_CACHE", raising=False)
+    monkeypatch.setattr(_traces, "_memory", {})
+    calls = []
+
+    def fn(a, b):
+        calls.append(1)
+        return [float(np.sum(a)), int(b)]
+
+    assert _traces.memo("t", fn, np.arange(3.0), np.int64(2)) == [3.0, 2]
+    assert _traces.memo("t", fn, np.arange(3.0), np.int64(2)) == [3.0, 2] and len(calls) == 1
+    assert _traces.memo("t", fn, np.arange(4.0), np.int64(2)) == [6.0, 2] and len(calls) == 2  # other content
+    files = list((tmp_path / "c").rglob("memo/t-*.json"))
+    assert len(files) == 2
+    monkeypatch.setattr(_traces, "_memory", {})  # a new process: read from disk
+    assert _traces.memo("t", fn, np.arange(3.0), np.int64(2)) == [3.0, 2] and len(calls) == 2
+    for f in files:
+        f.write_text("{not json")
+    monkeypatch.setattr(_traces, "_memory", {})
+    assert _traces.memo("t", fn, np.arange(3.0), np.int64(2)) == [3.0, 2] and len(calls) == 3  # recomputed
+    monkeypatch.setenv("STIFFBAYES_CACHE", "0")
+    monkeypatch.setattr(_traces, "_memory", {})
+    assert _traces.memo("t", fn, np.arange(5.0), np.int64(1)) == [10.0, 1] and len(calls) == 4
+    assert len(list((tmp_path / "c").rglob("memo/t-*.json"))) == 2  # nothing written with the cache off

@@ -27,7 +27,7 @@ import threading
 from pathlib import Path
 from typing import Callable
 
-__all__ = ["traced", "source_fingerprint"]
+__all__ = ["traced", "memo", "source_fingerprint"]
 
 _lock = threading.Lock()
 _memory: dict[str, object] = {}
@@ -149,3 +149,60 @@ def traced(name: str, fn: Callable, *, static=(), custom_calls: tuple[str, ...] 
     call.__wrapped__ = fn
     call._cache_size = lambda: len(keys)  # distinct traced signatures (as jax.jit's _cache_size)
     return call
+
+
+def _content_key(name: str, args) -> str:
+    """Hash of a name, this package's sources and the content of ``args`` (pytrees: structure and leaf bytes)."""
+    import jax
+    import numpy as np
+
+    leaves, treedef = jax.tree_util.tree_flatten(args)
+    h = hashlib.sha256()
+    h.update(source_fingerprint().encode())
+    h.update(name.encode())
+    h.update(str(treedef).encode())
+    for leaf in leaves:
+        a = np.asarray(leaf)
+        h.update(f"{a.dtype}{a.shape}".encode())
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()[:40]
+
+
+def memo(name: str, fn: Callable, *args):
+    """``fn(*args)`` (a JSON value: numbers, lists, dicts, strings), kept on disk by content.
+
+    For the few deterministic facts of a robot or rig that every command recomputes
+    (the sampled reach of the default envelope, the joints a rig cannot excite): a
+    warm process reads them instead of loading and running their programs. Keyed by
+    :func:`_content_key` (this package's sources and every leaf of ``args``), so a
+    changed robot, rig or line of stiffbayes computes them again; kept beside the
+    traces (``memo/``), in memory only with ``STIFFBAYES_CACHE=0``; a damaged file is
+    recomputed, an unwritable folder is the cache's one warning.
+    """
+    import json
+
+    key = f"{name}-{_content_key(name, args)}"
+    if key in _memory:
+        return _memory[key]
+    folder = _folder()
+    path = None if folder is None else folder.parent / "memo" / f"{key}.json"
+    value = None
+    if path is not None and path.is_file():
+        try:
+            value = json.loads(path.read_text())
+        except (OSError, ValueError):
+            value = None
+    if value is None:
+        value = fn(*args)
+        if path is not None:
+            from stiffbayes import _cache
+
+            try:
+                path.parent.mkdir(parents=True, exist_ok=True)
+                tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+                tmp.write_text(json.dumps(value))
+                os.replace(tmp, path)
+            except OSError as exc:
+                _cache._warn_once(f"the compilation cache could not be written ({exc.strerror or exc}); going on without it")
+    _memory[key] = value
+    return value

@@ -334,6 +334,15 @@ def _why(kind, score, var_before, red, unexcitable, load_name) -> str:
 
 @functools.lru_cache(maxsize=16)
 def _unexcitable_cached(rig, n_samples: int, seed: int, rtol: float) -> tuple:
+    # kept on disk per rig content and version: every design and campaign start asks
+    from stiffbayes._traces import memo
+
+    facts = (rig.robot, rig.envelope, _sensor_tuple(rig.sensors)[0], tuple(rig.loads))
+    return tuple(memo("unexcitable-joints", lambda *_: list(_unexcitable_now(rig, n_samples, seed, rtol)),
+                      facts, np.int64(n_samples), np.int64(seed), np.float64(rtol)))
+
+
+def _unexcitable_now(rig, n_samples: int, seed: int, rtol: float) -> tuple:
     q = candidate_poses(rig.robot, rig.envelope, n_samples, seed=seed)
     h = design_matrices(rig.robot, rig.sensors, q, list(rig.loads), whiten=False)  # (C, L, M, n)
     n = rig.robot.n_joints

@@ -186,7 +186,17 @@ SafetyPolicy = Envelope
 
 
 def _sample_reach(robot: Robot, n_samples: int = 4096):
-    """Sampled max TCP distance from the base origin and from joint 1's axis (seed 0)."""
+    """Sampled max TCP distance from the base origin and from joint 1's axis (seed 0).
+
+    Computed once per robot and version (:func:`stiffbayes._traces.memo`): every rig
+    load needs it, and 4096 poses of kinematics are a noticeable part of a warm command.
+    """
+    from stiffbayes._traces import memo
+
+    return tuple(memo("sample-reach", lambda rb, ns: list(_sample_reach_now(rb, int(ns))), robot, np.int64(n_samples)))
+
+
+def _sample_reach_now(robot: Robot, n_samples: int):
     rng = np.random.default_rng(0)
     lo = np.maximum(np.asarray(robot.lower), -np.pi)
     hi = np.minimum(np.asarray(robot.upper), np.pi)
