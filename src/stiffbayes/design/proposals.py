@@ -372,6 +372,46 @@ def unexcitable_joints(rig, *, n_samples: int = 256, seed: int = 0, rtol: float 
     return _unexcitable_cached(rig, int(n_samples), int(seed), float(rtol))
 
 
+_REFINABLE = ("A", "D", "eig", "worst", "worst_rel", "task")
+_LOADED: set = set()
+
+
+def _load_refinement(criterion, sub, robot, rig, cov, n_refine, target, prob, load_sd):
+    """Start loading the refinement's program in a thread, while the candidates are drawn and scored.
+
+    The refinement is the largest program of a design (its executable takes ~0.3-0.5 s
+    to load from the compilation cache); run once on placeholder poses of the real
+    shapes (its result is discarded), it is ready when the real refinement starts. Once
+    per process and shape; the thread's failure only means the real call loads it.
+    """
+    import threading
+
+    lin_kind = "D" if criterion == "eig" else criterion
+    n = robot.n_joints
+    sens, _ = _sensor_tuple(rig.sensors)
+    key = (lin_kind, n_refine, sub.shape, len(sens), len(rig.loads))
+    if key in _LOADED or (lin_kind == "task" and rig.task is None):
+        return None
+    _LOADED.add(key)
+    force, offset = _load_arrays(robot, list(rig.loads))
+    tsd = _criteria.target_log_sd(target, prob) if lin_kind == "worst_rel" else None
+    ctx = _context(lin_kind, sub, cov, _task_matrix(robot, rig.task) if lin_kind == "task" else None, tsd, load_sd)
+    mid = 0.5 * (np.maximum(np.asarray(robot.lower), -np.pi) + np.minimum(np.asarray(robot.upper), np.pi))
+    q0 = np.tile(mid, (n_refine, 1))
+    args = (robot, sens, force, offset, ctx, jnp.asarray(q0), jnp.zeros(n_refine, jnp.int32), jnp.asarray(q0 - 0.3),
+            jnp.asarray(q0 + 0.3))
+
+    def run():
+        try:
+            jax.block_until_ready(_refine_program(lin_kind, 40)(*args))
+        except Exception:  # noqa: BLE001 - a placeholder run; the real refinement reports its own errors
+            pass
+
+    t = threading.Thread(target=run, name="stiffbayes-load-refinement", daemon=True)
+    t.start()
+    return t
+
+
 def next_experiment(
     posterior_or_draws,
     rig,
@@ -429,6 +469,9 @@ def next_experiment(
         raise ConfigurationError("argument 'posterior_or_draws': needs at least two draws (a covariance)")
     rng = np.random.default_rng(seed)
     sub = draws if draws.shape[0] <= n_draws else draws[rng.choice(draws.shape[0], int(n_draws), replace=False)]
+    loading = None
+    if refine and n_refine > 0 and not plan and criterion in _REFINABLE:
+        loading = _load_refinement(criterion, sub, robot, rig, cov, int(n_refine), target, prob, load_sd)
     if candidates is None:
         q = candidate_poses(robot, rig.envelope, int(n_candidates), seed=seed)
     else:
@@ -457,6 +500,8 @@ def next_experiment(
     flat = np.argsort(-scores, axis=None)
     best_c, best_l = np.unravel_index(flat[0], scores.shape)
     q_best, l_best, s_best, refined = q[best_c], int(best_l), float(scores[best_c, best_l]), False
+    if loading is not None:
+        loading.join()
     if refine and n_refine > 0:
         top = flat[: int(n_refine)]
         tc, tl = np.unravel_index(top, scores.shape)
