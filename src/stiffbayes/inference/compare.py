@@ -7,6 +7,20 @@ each fit's pointwise log-likelihood, ``arviz.compare``). The preferred model is 
 simplest (the order of :data:`~stiffbayes.inference.models.MODELS`: vjm, links, hd)
 whose elpd_loo is within :data:`TIE_SE` standard errors of the difference (``dse``)
 of the best one: a richer model must earn its parameters.
+
+Importance-resampled Laplace draws repeat (hd's Laplace proposal keeps an importance ESS
+of ~5-15 of 2000 draws, ~120 distinct ones, on the demo rig's 30 experiments). PSIS on
+such draws fits its Pareto tail to ties: k̂ = ∞ and elpd_loo = NaN, and az.compare
+then ranks the other model first (10 of the 20 misses of hd in 100 replicates,
+experiments/misspecification.py). :func:`loo` therefore collapses the repeated draws
+into distinct ones with their multiplicities n_u as weights, the same discrete
+posterior, and smooths the LOO ratios n_u / p(y_i | θ_u) (Vehtari et al. 2024, PSIS
+with weighted draws):
+
+.. math:: \mathrm{elpd}_i = \log \sum_u \tilde w_{iu}\, p(y_i \mid \theta_u), \qquad
+          \tilde w_{iu} = \mathrm{PSIS}\big(n_u / p(y_i \mid \theta_u)\big) \text{ normalised over } u
+
+Draws without repeats (NUTS, emcee, plain Laplace) go to ``az.loo`` unchanged.
 """
 
 from __future__ import annotations
@@ -17,7 +31,7 @@ import warnings
 from stiffbayes.errors import ConfigurationError
 from stiffbayes.inference.models import MODELS, check_model
 
-__all__ = ["compare_models", "parse_models", "TIE_SE"]
+__all__ = ["TIE_SE", "compare_models", "loo", "parse_models"]
 
 #: a model within this many standard errors (dse) of the best one ties with it. Two: on
 #: ideal data (experiments/model_compare.py) hd, nesting vjm, came out 4-6 elpd (1.3-1.6 dse)
@@ -35,6 +49,46 @@ def parse_models(text) -> tuple:
     if len(set(names)) < 2 or len(set(names)) != len(names):
         raise ConfigurationError(f"option --compare: name at least two different models ({', '.join(MODELS)}), got {text!r}")
     return tuple(names)
+
+
+def loo(idata):
+    """PSIS-LOO of one fit's InferenceData (``log_likelihood`` group), repeated draws collapsed (module docstring).
+
+    Returns an ArviZ ``ELPDData`` (what ``az.loo(idata, pointwise=True)`` returns; ``n_samples``
+    counts the distinct draws), for ``az.compare``.
+    """
+    import arviz as az
+    import numpy as np
+    import xarray as xr
+    from arviz.stats.stats_utils import ELPDData
+    from scipy.special import logsumexp
+
+    from stiffbayes.inference.psis import psislw
+
+    var = next(iter(idata.log_likelihood.data_vars))
+    da = idata.log_likelihood[var]
+    obs_dims = [d for d in da.dims if d not in ("chain", "draw")]
+    ll = np.asarray(da.transpose("chain", "draw", *obs_dims)).reshape(da.sizes["chain"] * da.sizes["draw"], -1)
+    uniq, counts = np.unique(ll, axis=0, return_counts=True)
+    if uniq.shape[0] == ll.shape[0]:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return az.loo(idata, pointwise=True)
+    logw = np.log(counts / counts.sum())
+    ratio = logw[None, :] - uniq.T  # (n, U): log n_u / p(y_i | θ_u), up to a constant
+    lw, k = psislw(ratio - ratio.max(axis=1, keepdims=True))
+    elpd_i = logsumexp(lw + uniq.T, axis=1)
+    lppd = float(np.sum(logsumexp(logw[None, :] + uniq.T, axis=1)))
+    n, u = elpd_i.size, uniq.shape[0]
+    good_k = min(1.0 - 1.0 / np.log10(u), 0.7) if u > 10 else 0.7
+    coords = {d: da.coords[d].values for d in obs_dims if d in da.coords}
+    shape = [da.sizes[d] for d in obs_dims]
+    loo_i = xr.DataArray(elpd_i.reshape(shape), dims=obs_dims, coords=coords, name="loo_i")
+    pareto_k = xr.DataArray(np.asarray(k).reshape(shape), dims=obs_dims, coords=coords, name="pareto_shape")
+    return ELPDData(data=[float(elpd_i.sum()), float((n * np.var(elpd_i)) ** 0.5), lppd - float(elpd_i.sum()), u, n,
+                          bool(np.any(np.asarray(k) > good_k)), loo_i, pareto_k, "log", good_k],
+                    index=["elpd_loo", "se", "p_loo", "n_samples", "n_data_points", "warning", "loo_i", "pareto_k", "scale",
+                           "good_k"])
 
 
 def compare_models(dataset, models=("vjm", "hd", "links"), *, method="laplace", **fit_options) -> dict:
@@ -64,7 +118,7 @@ def compare_models(dataset, models=("vjm", "hd", "links"), *, method="laplace", 
         posts[nm] = fit(dataset, method=method, model=nm, progress=False, **fit_options)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        table = az.compare({nm: p.idata for nm, p in posts.items()}, ic="loo")
+        table = az.compare({nm: loo(p.idata) for nm, p in posts.items()}, ic="loo")
     rows = []
     for nm, r in table.iterrows():
         def num(v):
