@@ -21,6 +21,14 @@ Targets: median over seeds of n(fleet)/n(default) ≤ 0.6 (typical robot) with t
 prior's intervals covering at the nominal rate; μ covered on every joint; every aged
 joint flagged and no unaged joint flagged (≥ 20 seeds).
 
+The ratio has a floor that no fleet prior can go under (:func:`information_bound`, in the
+JSON's ``information_arithmetic`` and ``notes``): the stop rule asks every joint for a
+log-k sd s_t = asinh(0.10)/1.96 = 0.0509, the exact population's sd at a 15 % spread is
+τ = 0.149, so the data must still bring 1 − (s_t/τ)² = 88 % of the final precision:
+n(fleet)/n(default) ≥ 0.884 in the linear-Gaussian limit; 0.6 needs a spread ≤ 8.1 %.
+Each seed's JSON keeps the population fit's input (``population.records``,
+``wear_records``: the campaigns' Gaussian summaries) and its settings.
+
     python experiments/fleet_benchmark.py --seeds 20 --jobs 2
 
 writes ``experiments/results/fleet_benchmark.json`` and ``fleet_benchmark.png``; per-seed
@@ -51,7 +59,7 @@ def run_seed(seed: int, args) -> dict:
     from stiffbayes.campaign.config import DEMO_RIG
     from stiffbayes.campaign.loop import run_campaign
     from stiffbayes.campaign.rig import rig_from_dict
-    from stiffbayes.fleet.population import fit_population, load_records
+    from stiffbayes.fleet.population import _record_dict, fit_population, load_records
     from stiffbayes.fleet.simulate import campaign_config, draw_robots, hidden_population, simulate_fleet
     from stiffbayes.fleet.wear import wear_table
 
@@ -70,7 +78,8 @@ def run_seed(seed: int, args) -> dict:
                              "mu_covered": ((lo <= mu_true) & (mu_true <= hi)).tolist(), "tau_true": tau_true.tolist(),
                              "tau_low": tlo.tolist(), "tau_high": thi.tolist(), "tau_covered": ((tlo <= tau_true) & (tau_true <= thi)).tolist(),
                              "pred_mean": pop.predictive()[0].tolist(), "pred_sd": pop.predictive()[1].tolist(), "info": pop.info,
-                             "fleet_experiments": [c["experiments"] for c in man["campaigns"]]}
+                             "fleet_experiments": [c["experiments"] for c in man["campaigns"]],
+                             "records": [_record_dict(r) for r in recs]}  # the fit's input: a refit needs no campaign
         out["fleet_wall_s"] = time.perf_counter() - t0
         # ---- the 13th robot and the far one
         mu, tau = hidden_population(rig.robot, spread=args.spread, seed=seed)
@@ -106,10 +115,12 @@ def run_seed(seed: int, args) -> dict:
                 rows.append({"robot_id": r.robot_id, "joint": int(r.joint), "aged": aj == r.joint, "robot_aged": aj is not None,
                              "drop_median": r.drop_median, "p_drop": r.p_drop, "flagged": bool(r.flagged), "informed": bool(r.informed)})
             out["wear"] = rows
+            out["wear_records"] = [_record_dict(r) for r in wrecs]
             out["wear_experiments"] = [c["experiments"] for c in wman["campaigns"]]
             out["wear_settings"] = {"campaign_target": args.wear_target, "drop": args.drop, "loss": 0.15, "years": 3.0}
             out["wear_wall_s"] = time.perf_counter() - t1
     out["wall_s"] = time.perf_counter() - t0
+    out["settings"] = {"warmup": args.warmup, "samples": args.samples, "chains": args.chains, "robots": args.robots, "spread": args.spread}
     return out
 
 
@@ -152,6 +163,8 @@ def summarize(work: Path, args) -> dict:
     summ["population"] = {"mu_covered_all_joints_fraction": float(mu_cov.all(axis=1).mean()), "mu_coverage_per_joint": mu_cov.mean(axis=0).tolist(),
                           "mu_coverage": float(mu_cov.mean()), "tau_coverage": float(tau_cov.mean()),
                           "max_r_hat": float(max(s["population"]["info"].get("r_hat_max", np.nan) for s in seeds)),
+                          "r_hat_max_per_seed": [float(s["population"]["info"].get("r_hat_max", np.nan)) for s in seeds],
+                          "ess_min": float(min(s["population"]["info"].get("ess_min", np.nan) for s in seeds)),
                           "divergences": int(sum(s["population"]["info"].get("divergences", 0) for s in seeds))}
     wear = [r for s in seeds for r in s.get("wear", [])]
     if wear:
@@ -173,19 +186,60 @@ def summarize(work: Path, args) -> dict:
         "no_unaged_robot_joint_flagged": bool(wear) and summ["wear"]["unaged_robot_flagged"] == 0,
     }
     pred_sd = np.array([s["population"]["pred_sd"] for s in seeds])
-    summ["information_arithmetic"] = {
-        "note": ("linear-Gaussian estimate of what a prior of sd s_p saves on a joint that must reach sd s_t = 0.10/1.96 in log k: "
-                 "the data must bring 1/s_t^2 - 1/s_p^2 instead of 1/s_t^2, i.e. n_fleet/n_default ~ 1 - (s_t/s_p)^2 for the joint that "
-                 "decides the stopping"),
-        "median_predictive_sd": float(np.median(pred_sd)),
-        "expected_ratio": float(1 - (0.10 / 1.959964 / np.median(pred_sd)) ** 2),
-    }
+    bound = information_bound(0.10, args.spread, float(np.median(pred_sd)))
+    summ["information_arithmetic"] = bound
     notes = ["fast paths: every campaign's final fit is the loop's Laplace approximation (final_method='laplace', sigma known); "
              "the population model is NUTS (numpyro, chains vectorised) on the campaigns' Gaussian posterior summaries",
-             f"seeds run: {len(seeds)} (asked: see settings; the command below reruns and extends them, --summarize rebuilds)"]
+             f"seeds run: {len(seeds)} (asked: see settings; the command below reruns and extends them, --summarize rebuilds)",
+             bound["note"]]
+    mixed = sorted({json.dumps(s.get("settings")) for s in seeds})
+    if len(mixed) > 1:
+        notes.append(f"WARNING: the seeds were run with different settings: {mixed}")
     return {"benchmark": "fleet_benchmark", "notes": notes, "settings": {k: v for k, v in vars(args).items() if k != "summarize"}, "summary": summ,
             "machine": {"python": platform.python_version(), "cpus": os.cpu_count(), "loadavg_end": list(os.getloadavg())},
             "rows": seeds}
+
+
+def information_bound(target: float, spread: float, pred_sd: float, prob: float = 0.95, default_sd: float = math.log(10.0)) -> dict:
+    r"""The least n(fleet)/n(default) a prior can give, from the campaign's own stop rule.
+
+    The stop rule (:func:`stiffbayes.campaign.results.relative_halfwidths`, ``target_reached``):
+    every identifiable joint's h = (k_hi − k_lo) / (2 k_med) ≤ target, the equal-tailed
+    ``prob`` interval of k. For a Gaussian log-k posterior of sd s, k_med = e^m and
+    k_hi/lo = e^{m ± z s} (z = Φ⁻¹((1 + prob)/2)), so h = sinh(z s): the rule is
+    s ≤ s_t = asinh(target) / z. In the linear-Gaussian limit (each experiment adds the
+    same Fisher information I to the joint that decides the stop), a campaign from a prior
+    of sd s_p needs n = (1/s_t² − 1/s_p²) / I, so against the default prior (sd log 10)
+
+    .. math:: n_{fleet}/n_{default} = (1/s_t^2 - 1/s_p^2) / (1/s_t^2 - 1/s_0^2),
+
+    evaluated at s_p = τ = sqrt(log(1 + spread²)) (a population known exactly: the best any
+    fleet prior can do) and at the fleet prior actually used (the predictive sd, which adds
+    Var μ and the uncertainty of τ). Also the spread at which this bound is ``0.6``.
+    """
+    from scipy.stats import norm
+
+    z = float(norm.ppf(0.5 + prob / 2))
+    s_t = math.asinh(target) / z
+    tau = math.sqrt(math.log1p(spread**2))
+
+    def ratio(sp):
+        return (1 / s_t**2 - 1 / sp**2) / (1 / s_t**2 - 1 / default_sd**2)
+
+    # the prior sd at which ratio = 0.6, and the spread of k it is
+    sp06 = 1.0 / math.sqrt(1 / s_t**2 - 0.6 * (1 / s_t**2 - 1 / default_sd**2))
+    out = {"stop_rule": f"every identifiable joint: (k_hi - k_lo) / (2 k_med) <= {target:g}, equal-tailed {prob:g} interval",
+           "z": z, "s_t": s_t, "s_t_naive_target_over_z": target / z, "tau_true": tau, "median_predictive_sd": pred_sd,
+           "bound_known_population": ratio(tau), "bound_fleet_prior_used": ratio(pred_sd),
+           "data_share_of_final_precision_known_population": 1 - s_t**2 / tau**2,
+           "prior_sd_for_ratio_0.6": sp06, "spread_for_ratio_0.6": math.sqrt(math.expm1(sp06**2))}
+    out["note"] = (f"information bound from the stop rule h = sinh(z s) <= {target:g}: s_t = asinh({target:g})/{z:.4f} = {s_t:.5f} in log k; "
+                   f"a prior of sd s_p leaves the data (1/s_t^2 - 1/s_p^2) of the precision, so n_fleet/n_default >= "
+                   f"{ratio(tau):.3f} with the population known exactly (s_p = tau = {tau:.4f}, spread {100 * spread:g} %) and "
+                   f"{ratio(pred_sd):.3f} with the fleet prior used (median predictive sd {pred_sd:.4f}); the target 0.6 needs "
+                   f"s_p <= {sp06:.4f}, a spread of {100 * out['spread_for_ratio_0.6']:.1f} % (linear-Gaussian limit, constant "
+                   "information per experiment; integer experiment counts scatter a per-seed ratio around it)")
+    return out
 
 
 def _binom_band(n, p):
@@ -240,8 +294,8 @@ def main(argv=None):
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--robots", type=int, default=12)
     ap.add_argument("--spread", type=float, default=0.15)
-    ap.add_argument("--warmup", type=int, default=500)
-    ap.add_argument("--samples", type=int, default=500)
+    ap.add_argument("--warmup", type=int, default=1000)
+    ap.add_argument("--samples", type=int, default=2000)
     ap.add_argument("--chains", type=int, default=4)
     ap.add_argument("--wear", type=int, default=1, help="1: run the wear part (0: skip)")
     ap.add_argument("--wear-target", type=float, default=0.05)
