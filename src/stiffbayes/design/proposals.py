@@ -30,8 +30,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 from stiffbayes.design import criteria as _criteria
@@ -63,11 +61,9 @@ from stiffbayes.design.criteria import (  # noqa: F401  (re-exported through __a
     posterior_covariance,
     variance_reduction,
 )
-from stiffbayes._traces import traced
-from stiffbayes.kinematics._native import TARGET as _NATIVE_TARGET
-from stiffbayes.kinematics._native import available as _native_available
 from stiffbayes.errors import ConfigurationError, SafetyError
 from stiffbayes.hardware.safety import describe_reasons, pose_ok
+from stiffbayes.design.refine import _REFINABLE, _load_refinement, refine, refine_candidates
 
 __all__ = [
     # the criteria (stiffbayes.design.criteria), re-exported
@@ -233,89 +229,6 @@ class OfflineDesign:
     n_exchanges: int
 
 
-# ================================================================= refinement
-def _refine_solver():
-    """The optimistix minimiser of :func:`refine` (BFGS with a backtracking line search)."""
-    import optimistix as optx  # here: only tracing the refinement needs it (a warm process loads the program)
-
-    return optx.BFGS(rtol=1e-8, atol=1e-8)
-
-
-def _refine_kernel(kind: str, robot, sensors: tuple, force, offset, ctx: _Context, q0, load_idx, lo, hi, max_steps: int):
-    def score(qc, l):
-        h = _whitened_design(robot, sensors, force[l][None], offset[l][None], qc)  # (1, M, n)
-        return _eval_h(kind, h, ctx)[0]
-
-    def one(q_start, l, lo_c, hi_c):
-        width = hi_c - lo_c
-        p0 = jnp.clip((q_start - lo_c) / width, 1e-6, 1 - 1e-6)
-        u0 = jnp.log(p0) - jnp.log1p(-p0)
-        scale = jnp.abs(score(q_start, l)) + 1e-300
-
-        def objective(u, _):
-            return -score(lo_c + width * jax.nn.sigmoid(u), l) / scale
-
-        import optimistix as optx
-
-        sol = optx.minimise(objective, _refine_solver(), u0, max_steps=max_steps, throw=False)
-        return lo_c + width * jax.nn.sigmoid(sol.value)
-
-    return jax.vmap(one)(q0, load_idx, lo, hi)
-
-
-@functools.lru_cache(maxsize=None)
-def _refine_program(kind: str, max_steps: int):
-    """:func:`_refine_kernel` for one criterion, traced once per machine and version (stiffbayes._traces)."""
-    def run(robot, sensors, force, offset, ctx, q0, load_idx, lo, hi):
-        return _refine_kernel(kind, robot, sensors, force, offset, ctx, q0, load_idx, lo, hi, max_steps)
-
-    return traced(f"refine-{kind}", run, static=(kind, max_steps), custom_calls=(_NATIVE_TARGET,), prepare=_native_available)
-
-
-def refine_candidates(kind: str, draws, robot, sensors, q0, loads, load_index, envelope, *, cov=None, task=None, radius: float = 0.3, max_steps: int = 40,
-                      target_sd=None, load_sd: float = 0.0):
-    r"""Gradient refinement of candidates (C, n) each with its load (C,), through the kinematics.
-
-    Maximises the linearised criterion ``kind`` (``"eig"`` is refined through its
-    linearisation ``"D"``) over q in the box [max(lower + margin, q0 − radius),
-    min(upper − margin, q0 + radius)], reparametrised q = lo + (hi − lo) sigmoid(u)
-    so that every iterate stays inside the joint limits; optimistix BFGS on
-    −score / |score(q0)|. Every refined pose is re-checked with ``pose_ok``; one that
-    fails the envelope is replaced by its starting pose.
-
-    Returns
-    -------
-    q : (C, n) refined poses (or the starting ones), ok : (C,) bool — True where the
-    refined pose passed the envelope.
-    """
-    lin_kind = "D" if kind == "eig" else kind
-    if lin_kind not in _LINEAR_KINDS:
-        raise ConfigurationError(f"argument 'criterion': must be one of {', '.join(CRITERIA)}, got {kind!r}")
-    n = robot.n_joints
-    d = _draws(draws, n)
-    sens, _ = _sensor_tuple(sensors)
-    q0 = _candidates(q0, n)
-    force, offset = _load_arrays(robot, loads)
-    c = posterior_covariance(d, cov)
-    ctx = _context(lin_kind, d, c, _task_matrix(robot, task) if lin_kind == "task" else None, target_sd, load_sd)
-    margin = float(envelope.joint_margin) + 1e-9
-    lo = np.maximum(np.asarray(robot.lower) + margin, q0 - radius)
-    hi = np.minimum(np.asarray(robot.upper) - margin, q0 + radius)
-    lo, hi = np.minimum(lo, q0), np.maximum(hi, q0)
-    hi = np.maximum(hi, lo + 1e-9)
-    li = jnp.asarray(np.asarray(load_index, dtype=np.int32).reshape(-1))
-    q_ref = np.asarray(_refine_program(lin_kind, int(max_steps))(robot, sens, force, offset, ctx, jnp.asarray(q0), li, jnp.asarray(lo), jnp.asarray(hi)))
-    ok = np.all(np.isfinite(q_ref), axis=1)
-    q_ref = np.where(ok[:, None], q_ref, q0)
-    mask, _ = pose_ok(robot, envelope, q_ref)
-    ok &= np.asarray(mask)
-    return np.where(ok[:, None], q_ref, q0), ok
-
-
-#: the public name of :func:`refine_candidates`
-refine = refine_candidates
-
-
 # ============================================================ next experiment
 def _why(kind, score, var_before, red, unexcitable, load_name) -> str:
     """One line: the score, the (up to 3) joints whose Var(log k) shrinks most, the blind ones."""
@@ -370,46 +283,6 @@ def unexcitable_joints(rig, *, n_samples: int = 256, seed: int = 0, rtol: float 
     Cached per rig.
     """
     return _unexcitable_cached(rig, int(n_samples), int(seed), float(rtol))
-
-
-_REFINABLE = ("A", "D", "eig", "worst", "worst_rel", "task")
-_LOADED: set = set()
-
-
-def _load_refinement(criterion, sub, robot, rig, cov, n_refine, target, prob, load_sd):
-    """Start loading the refinement's program in a thread, while the candidates are drawn and scored.
-
-    The refinement is the largest program of a design (its executable takes ~0.3-0.5 s
-    to load from the compilation cache); run once on placeholder poses of the real
-    shapes (its result is discarded), it is ready when the real refinement starts. Once
-    per process and shape; the thread's failure only means the real call loads it.
-    """
-    import threading
-
-    lin_kind = "D" if criterion == "eig" else criterion
-    n = robot.n_joints
-    sens, _ = _sensor_tuple(rig.sensors)
-    key = (lin_kind, n_refine, sub.shape, len(sens), len(rig.loads))
-    if key in _LOADED or (lin_kind == "task" and rig.task is None):
-        return None
-    _LOADED.add(key)
-    force, offset = _load_arrays(robot, list(rig.loads))
-    tsd = _criteria.target_log_sd(target, prob) if lin_kind == "worst_rel" else None
-    ctx = _context(lin_kind, sub, cov, _task_matrix(robot, rig.task) if lin_kind == "task" else None, tsd, load_sd)
-    mid = 0.5 * (np.maximum(np.asarray(robot.lower), -np.pi) + np.minimum(np.asarray(robot.upper), np.pi))
-    q0 = np.tile(mid, (n_refine, 1))
-    args = (robot, sens, force, offset, ctx, jnp.asarray(q0), jnp.zeros(n_refine, jnp.int32), jnp.asarray(q0 - 0.3),
-            jnp.asarray(q0 + 0.3))
-
-    def run():
-        try:
-            jax.block_until_ready(_refine_program(lin_kind, 40)(*args))
-        except Exception:  # noqa: BLE001 - a placeholder run; the real refinement reports its own errors
-            pass
-
-    t = threading.Thread(target=run, name="stiffbayes-load-refinement", daemon=True)
-    t.start()
-    return t
 
 
 def next_experiment(
