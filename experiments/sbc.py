@@ -17,18 +17,47 @@ range of a real campaign (deflections of 1e-5..1e-3 m against a 1e-6..1e-4 m sen
 For ``--method exact-linear`` the prior is the Gaussian compliance prior
 (``space="compliance"``, σ known = 1e-5 m): its posterior is exactly conjugate.
 
+Models (``--model``, issue 12): ``vjm`` (above), ``hd`` (harmonic-drive three-slope
+joints: log k is the middle slope K2, plus per joint log K1/K2, log K3/K2, log T1, log T2
+with the catalogue priors of :data:`stiffbayes.inference.models.HD_PRIOR`) and ``links``
+(vjm plus the two UR5 tubes, a log factor on each tube's compliance ~ N(0, 0.5²)). For
+each, θ is drawn from that model's prior (the moderate log k and σ priors above, the
+model's own priors for its extra sites), the readings from that model's own numpyro
+program (prior predictive), and the fit is that model's. Every latent site is ranked
+(log k, log σ, then the extra sites); ``primary_pass`` is the verdict on log k and σ,
+``all_pass`` on every site (with p sites tested at 0.01 a calibrated fit still fails one
+with chance 1 - 0.99^p, stated in the JSON as ``chance_one_fails_if_calibrated``).
+
+Runs of record (experiments/results/sbc_<model>.json, NUTS, the posterior itself):
+
+- ``--model links --n 200 --workers 2`` (4 chains x (500 warmup + 500), L = 99, 10 bins):
+  232 s on 2 shared cores; every p > 0.29; R̂ ≤ 1.043, 209 divergences in 400k draws.
+- ``--model hd --n 100 --draws 49 --bins 10 --chains 2 --warmup 400 --samples 250 --workers 2``
+  (L = 49 of 500 draws): 3003 s on 2 shared cores (~60 s per fit; 4 x 1000 would take
+  ~2 h). Every rank histogram passes (min p 0.055 over 31 sites, 0.086 over log k and σ),
+  but the chains are poor: split R̂ > 1.05 in 43 of 100 data sets (max 2.5), smallest
+  ESS < L in 43, divergences in 82 (1823 of 50k draws), ~82 leapfrog steps per draw. The
+  pass is therefore weak evidence: the badly mixed directions are the curve's shape
+  (prior-dominated on 10 experiments), where two stuck chains still rank uniformly. A
+  longer run (4 x 1000, target acceptance 0.9) is the check still owed. The Laplace fit
+  of hd, even importance corrected, is no posterior here: its Pareto k̂ is 1.2-2.9 on this
+  design (1.2-1.9 on the demo rig's 30 experiments), so it is not used for SBC.
+
 Usage::
 
-    .venv/bin/python experiments/sbc.py [--method nuts|laplace|exact-linear] [--n 100]
-        [--draws 99] [--bins 10] [--seed 0] [--no-importance] [--out experiments/results]
+    .venv/bin/python experiments/sbc.py [--method nuts|laplace|exact-linear] [--model vjm|hd|links] [--n 100]
+        [--draws 99] [--bins 10] [--seed 0] [--no-importance] [--n-exp 10] [--chains 4] [--samples 500]
+        [--warmup 500] [--target-accept 0.8] [--out experiments/results]
         [--workers N | --scheduler tcp://host:8786 | --serial]
 
 The data sets are fitted on a local Dask cluster (one worker per core) unless
 ``--serial`` or ``--scheduler`` says otherwise (experiments/_replicates.py); each is
 seeded by its index, so the ranks are the same bit for bit however they ran.
 
-writes ``sbc_<method>.json`` (per parameter: χ², p, counts; pass/fail) and
-``sbc_<method>.png`` (rank histograms with the 99 % band of a uniform count).
+writes ``sbc_<method>.json`` (per parameter: χ², p, counts; pass/fail; for NUTS the chain
+diagnostics: largest split R̂, smallest ESS, divergences) and ``sbc_<method>.png`` (rank
+histograms with the 99 % band of a uniform count); ``--model hd|links``: ``sbc_<model>``
+(NUTS) or ``sbc_<model>_<method>``.
 """
 
 from __future__ import annotations
