@@ -17,10 +17,18 @@ records:
   ``fixture`` nuisance terms for load errors, drift and fixture errors): the matching
   model's fit (Laplace) and its coverage, and which of the two PSIS-LOO prefers, judged
   as ``fit --compare`` does (:func:`stiffbayes.inference.compare.compare_models`:
-  importance-resampled Laplace fits, the simplest model within ``TIE_SE`` dse of the best).
+  importance-resampled Laplace fits, PSIS-LOO with their repeated draws collapsed into
+  weights, :func:`stiffbayes.inference.compare.loo`; ``--loo arviz``: az.loo on the draws
+  as they are, the rule before; the simplest model within ``TIE_SE`` dse of the best).
 
 ``--curve`` adds the detection power against effect size for the harmonic drive and the
-links (the effect's departure from vjm scaled by 0.25 ... 2).
+links (the effect's departure from vjm scaled by :data:`CURVE_SCALES`, 0.1 ... 2; scale s
+means K1/K2 = 1 - 0.35 s, K3/K2 = 1 + 0.30 s for the drive, and the tubes' compliance
+1/EI times s for the links; the ``none`` effect is the point s = 0, the false-alarm rate).
+It writes ``<out stem>.png`` beside the JSON: the rate at which ``checks.misfit`` fires
+against s, with 95 % Clopper-Pearson intervals. The replicates of every scale share
+their index's poses, stiffnesses and noise (common random numbers), so the curve is
+smooth in s. ``--curve --no-compare`` is the power curve alone (vjm fits only).
 
 Usage::
 
@@ -53,7 +61,8 @@ EFFECTS = ("none", "harmonic_drive", "hysteresis", "links", "fixture", "load_err
 #: the model (and nuisance terms) that represents each effect, where one does
 MATCHING = {"harmonic_drive": ("hd", ()), "links": ("links", ()), "fixture": ("vjm", ("fixture",)),
             "load_error": ("vjm", ("loads",)), "drift": ("vjm", ("drift",))}
-CURVE_SCALES = (0.25, 0.5, 1.0, 2.0)
+CURVE_SCALES = (0.1, 0.25, 0.5, 0.75, 1.0, 1.5, 2.0)
+CURVE_EFFECTS = ("harmonic_drive", "links")
 RIG = Path(__file__).resolve().parents[1] / "examples" / "rig_sim.toml"
 
 
@@ -119,7 +128,8 @@ def _summary(post, k):
     return {"bias": list(med / k - 1.0), "covered": inside}
 
 
-def replicate(i: int, effect: str, scale: float = 1.0, sigma_scale: float = 1.0, compare: bool = True) -> dict:
+def replicate(i: int, effect: str, scale: float = 1.0, sigma_scale: float = 1.0, compare: bool = True,
+              loo_kind: str = "collapsed") -> dict:
     from stiffbayes.inference.fits import fit
 
     ds, k = simulate(i, effect, scale, sigma_scale)
@@ -139,30 +149,44 @@ def replicate(i: int, effect: str, scale: float = 1.0, sigma_scale: float = 1.0,
 
         import arviz as az
 
-        from stiffbayes.inference.compare import TIE_SE
+        from stiffbayes.inference.compare import TIE_SE, loo
 
         fits = {"vjm": fit(ds, method="laplace", num_chains=1, num_samples=2000, seed=i, progress=False, importance=True),
                 "matching": fit(ds, method="laplace", model=model, nuisance=nuisance, num_chains=1, num_samples=2000, seed=i,
                                 progress=False, importance=True)}
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            cmp = az.compare({nm: p.idata for nm, p in fits.items()}, ic="loo")
+            cmp = az.compare({nm: (loo(p.idata) if loo_kind == "collapsed" else p.idata) for nm, p in fits.items()}, ic="loo")
         best = str(cmp.index[0])
         diff, dse = float(cmp.loc["vjm", "elpd_diff"]), float(cmp.loc["vjm", "dse"])
         out["prefers_matching"] = bool(best == "matching" and diff > TIE_SE * dse)
         out["elpd_diff_vjm"] = diff if best == "matching" else -float(cmp.loc["matching", "elpd_diff"])
+        # why it loses when it loses: which ranked first, by how many dse, and how good each LOO was
+        other = "vjm" if best == "matching" else "matching"
+        out["compare_detail"] = {
+            "best": best, "elpd_diff": float(cmp.loc[other, "elpd_diff"]), "dse": float(cmp.loc[other, "dse"]),
+            **{f"{nm}_{key}": float(cmp.loc[nm, key]) for nm in fits for key in ("elpd_loo", "p_loo")},
+            **{f"{nm}_loo_warning": bool(cmp.loc[nm, "warning"]) for nm in fits},
+            **{f"{nm}_is_khat": fits[nm].info.get("laplace_psis_khat") for nm in fits},
+            **{f"{nm}_is_ess": fits[nm].info.get("laplace_psis_ess") for nm in fits},
+            **{f"{nm}_unique_draws": int(np.unique(np.asarray(fits[nm].idata.posterior["log_k"]).reshape(-1, 6), axis=0).shape[0])
+               for nm in fits}}
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            for nm, p in fits.items():
+                out["compare_detail"][f"{nm}_pareto_k_max"] = float(np.max(np.asarray(az.loo(p.idata, pointwise=True).pareto_k)))
     return out
 
 
 class _Task:
     """One replicate of one cell (picklable, for the Dask workers)."""
 
-    def __init__(self, cells, sigma_scale, compare):
-        self.cells, self.sigma_scale, self.compare = cells, sigma_scale, compare
+    def __init__(self, cells, sigma_scale, compare, loo_kind="collapsed"):
+        self.cells, self.sigma_scale, self.compare, self.loo_kind = cells, sigma_scale, compare, loo_kind
 
     def __call__(self, j: int):
         effect, scale, i = self.cells[j]
-        return replicate(i, effect, scale, self.sigma_scale, self.compare)
+        return replicate(i, effect, scale, self.sigma_scale, self.compare, self.loo_kind)
 
 
 def binomial_band(n: int, p: float = 0.95, level: float = 0.99) -> tuple[float, float]:
@@ -199,6 +223,63 @@ def aggregate(rows: list) -> dict:
     return {"cells": out}
 
 
+def clopper_pearson(k: int, n: int, level: float = 0.95) -> tuple[float, float]:
+    """Exact binomial interval of a proportion k/n."""
+    from scipy import stats
+
+    a = 1.0 - level
+    lo = 0.0 if k == 0 else float(stats.beta.ppf(a / 2, k, n - k + 1))
+    hi = 1.0 if k == n else float(stats.beta.ppf(1 - a / 2, k + 1, n - k))
+    return lo, hi
+
+
+def power_curve(res: dict) -> dict:
+    """effect -> rows (scale, n, misfit rate, 95 % interval), the ``none`` cell as scale 0."""
+    cells = {(c["effect"], c["scale"]): c for c in res["cells"]}
+    out = {}
+    for effect in CURVE_EFFECTS:
+        pts = sorted([c for (e, _), c in cells.items() if e == effect], key=lambda c: c["scale"])
+        if ("none", 1.0) in cells:
+            pts = [dict(cells["none", 1.0], scale=0.0)] + pts
+        rows = []
+        for c in pts:
+            k = round(c["misfit_rate"] * c["n"])
+            rows.append({"scale": c["scale"], "n": c["n"], "power": c["misfit_rate"], "ci95": clopper_pearson(k, c["n"])})
+        # the smallest scale whose power reaches 0.9 (None: none does)
+        reach = [r["scale"] for r in rows if r["power"] >= 0.9]
+        out[effect] = {"points": rows, "scale_power_0.9": min(reach) if reach else None}
+    return out
+
+
+def plot_curve(curve: dict, path: Path, title: str) -> None:
+    """Power of checks.misfit against effect scale, one line per effect."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.0, 4.0))
+    label = {"harmonic_drive": "harmonic drive (K1/K2 = 1-0.35 s, K3/K2 = 1+0.30 s)", "links": "link compliance (1/EI x s)"}
+    for j, (effect, c) in enumerate(curve.items()):
+        s = np.array([r["scale"] for r in c["points"]])
+        pw = np.array([r["power"] for r in c["points"]])
+        lo = np.array([r["ci95"][0] for r in c["points"]])
+        hi = np.array([r["ci95"][1] for r in c["points"]])
+        ax.plot(s, pw, "o-", color=f"C{j}", label=label.get(effect, effect))
+        ax.fill_between(s, lo, hi, color=f"C{j}", alpha=0.2)
+    ax.axhline(0.9, color="0.4", ls="--", lw=0.8)
+    ax.axhline(0.05, color="0.4", ls=":", lw=0.8)
+    ax.axvline(1.0, color="0.7", lw=0.8)
+    ax.set_xlabel("effect scale s (1 = realistic magnitude, 0 = ideal springs)")
+    ax.set_ylabel("P(checks.misfit fires)")
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--replicates", type=int, default=20)
@@ -206,19 +287,31 @@ def main(argv=None) -> int:
     ap.add_argument("--effects", default=",".join(EFFECTS))
     ap.add_argument("--sigma-scale", type=float, default=1.0, help="the tracker's sigma times this (0.1: a 2 um sensor)")
     ap.add_argument("--no-compare", action="store_true")
+    ap.add_argument("--loo", default="collapsed", choices=["collapsed", "arviz"],
+                    help="LOO of the comparison: compare.loo (default, as fit --compare) or az.loo on the raw draws (before)")
+    ap.add_argument("--rows", action="store_true", help="keep every replicate's record in the JSON (rows)")
     ap.add_argument("--out", default=str(Path(__file__).resolve().parent / "results" / "misspecification.json"))
     _replicates.add_arguments(ap)
     a = ap.parse_args(argv)
     effects = [e.strip() for e in a.effects.split(",") if e.strip()]
+    for e in effects:
+        if e not in EFFECTS:
+            ap.error(f"--effects: unknown effect {e!r} (known: {', '.join(EFFECTS)})")
+    if a.curve:  # the curve's end points: ideal springs (s = 0) and the realistic magnitude (s = 1)
+        effects += [e for e in ("none",) + CURVE_EFFECTS if e not in effects]
     cells = [(e, 1.0, i) for e in effects for i in range(a.replicates)]
     if a.curve:
-        cells += [(e, s, i) for e in ("harmonic_drive", "links") for s in CURVE_SCALES if s != 1.0 for i in range(a.replicates)]
+        cells += [(e, s, i) for e in CURVE_EFFECTS for s in CURVE_SCALES if s != 1.0 for i in range(a.replicates)]
     opts = _replicates.options(a)
     t0 = time.perf_counter()
-    rows = _replicates.map_replicates(_Task(cells, a.sigma_scale, not a.no_compare), range(len(cells)), **opts)
+    rows = _replicates.map_replicates(_Task(cells, a.sigma_scale, not a.no_compare, a.loo), range(len(cells)), **opts)
     res = aggregate(rows)
     res.update(replicates=a.replicates, n_experiments=N_EXP, sigma_scale=a.sigma_scale, wall_s=time.perf_counter() - t0,
-               how=_replicates.describe(opts), digest=_replicates.digest(rows))
+               how=_replicates.describe(opts), digest=_replicates.digest(rows), compare=not a.no_compare, loo=a.loo)
+    if a.curve:
+        res["curve"] = power_curve(res)
+    if a.rows:
+        res["rows"] = rows
     for c in res["cells"]:
         line = (f"{c['effect']:>15s} x{c['scale']:<4g} n={c['n']:3d}  vjm coverage {c['vjm_coverage']:.2f}  "
                 f"misfit {c['misfit_rate']:.2f}  |bias| max {max(c['vjm_median_abs_bias']):.3f}")
@@ -230,6 +323,14 @@ def main(argv=None) -> int:
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(json.dumps(res, indent=1))
     print(f"wrote {a.out} ({res['wall_s']:.0f} s, {res['how']})")
+    if a.curve:
+        png = Path(a.out).with_suffix(".png")
+        plot_curve(res["curve"], png, f"misfit power, demo rig, {N_EXP} experiments, sigma x {a.sigma_scale:g}, "
+                                      f"{a.replicates} replicates per point")
+        for effect, c in res["curve"].items():
+            print(f"{effect}: " + ", ".join(f"s={r['scale']:g}: {r['power']:.2f}" for r in c["points"])
+                  + f"  (power >= 0.9 from s = {c['scale_power_0.9']})")
+        print(f"wrote {png}")
     return 0
 
 
