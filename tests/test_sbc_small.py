@@ -61,3 +61,20 @@ def test_rank_and_chi2_helpers():
     assert sbc.ranks_of(draws, np.array([49.5]), 100).tolist() == [50]
     counts, chi2, p = sbc.chi2_uniform(np.repeat(np.arange(10), 10), 9, 10)
     assert counts.tolist() == [10] * 10 and chi2 == 0.0 and p == pytest.approx(1.0)
+
+
+def test_sbc_of_another_model_ranks_its_own_sites():
+    """--model links: θ (log k, σ and the tube factors) from links' prior, readings from its own program, links' fit."""
+    import numpy as np
+
+    res = sbc.run_sbc("laplace", n=6, n_draws=19, bins=4, seed=5, model="links", laplace_draws=400)
+    names = list(res["parameters"])
+    assert res["model"] == "links" and names[-2:] == ["link_log_scale[1]", "link_log_scale[2]"] and len(names) == 9
+    ranks = np.asarray(res["ranks"])
+    assert ranks.shape == (6, 9) and ranks.min() >= 0 and ranks.max() <= 19
+    assert res["primary_parameters"] == names[:7]
+    # the prior predictive of links draws its own site; vjm's has none
+    design, prior, _ = sbc.sbc_design("moderate", model="links")
+    assert set(sbc.simulate(design, prior, 3, 5, model="links")) == {"log_k", "sigma", "link_log_scale", "obs"}
+    design, prior, _ = sbc.sbc_design("moderate")
+    assert set(sbc.simulate(design, prior, 3, 5)) == {"log_k", "sigma", "obs"}
