@@ -206,8 +206,10 @@ def test_draws_file_is_what_arviz_writes(tmp_path):
     assert [str(s) for s in back.posterior["sigma"].coords["sensor"].values] == ["tracker", "gauge 2"]
 
 
-def test_fit_never_imports_arviz():
-    """A NUTS fit, its summary, checks and file need no ArviZ or scipy.stats (issue 11: ~1 s of import); .idata builds it on demand."""
+def test_fit_never_imports_arviz(tmp_path):
+    """A NUTS fit, its summary, checks and file need no ArviZ or scipy.stats (issue 11: ~1 s of import), and a
+    warm one not even numpyro (its programs come from disk); .idata builds the InferenceData on demand."""
+    import os
     import subprocess
     import sys
 
@@ -218,10 +220,13 @@ def test_fit_never_imports_arviz():
         "post = fit(example_table_path(), method='nuts', num_chains=2, num_samples=60, num_warmup=60, progress=False)\n"
         "post.to_dict(); post.to_netcdf(pathlib.Path(tempfile.mkdtemp()) / 'p.nc')\n"
         "assert post.checks is not None\n"
-        "print(sorted(m for m in ('arviz', 'scipy.stats', 'xarray', 'optimistix') if m in sys.modules))\n"
+        "print(sorted(m for m in ('arviz', 'scipy.stats', 'xarray', 'optimistix', 'numpyro') if m in sys.modules))\n"
         "post.idata\n"
         "print('arviz' in sys.modules)\n"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
-    assert out.returncode == 0, out.stderr[-2000:]
-    assert out.stdout.split("\n")[:2] == ["[]", "True"], out.stdout
+    env = dict(os.environ, STIFFBAYES_CACHE_DIR=str(tmp_path / "cache"))
+    env.pop("STIFFBAYES_CACHE", None)
+    cold, warm = (subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600, env=env) for _ in range(2))
+    assert cold.returncode == 0 and warm.returncode == 0, cold.stderr[-2000:] + warm.stderr[-2000:]
+    assert cold.stdout.split("\n")[:2] == ["['numpyro']", "True"], cold.stdout  # tracing the programs needs numpyro
+    assert warm.stdout.split("\n")[:2] == ["[]", "True"], warm.stdout

@@ -23,8 +23,6 @@ import warnings
 import jax
 import jax.numpy as jnp
 import numpy as np
-import numpyro
-from numpyro.infer.util import log_likelihood as _np_log_likelihood
 
 from stiffbayes._traces import traced
 from stiffbayes.inference.model import Design
@@ -155,7 +153,9 @@ def _loglik_fn(key):
     model = _bound_model(key)
 
     def f(design, prior, flat):
-        return _np_log_likelihood(model, flat, design, prior, observations=design.value)["obs"]
+        from numpyro.infer.util import log_likelihood  # numpyro only where the program is traced
+
+        return log_likelihood(model, flat, design, prior, observations=design.value)["obs"]
 
     # traced once per machine and version (stiffbayes._traces): a warm fit does not trace the model again
     return traced("loglik", f, static=(key,), custom_calls=(_NATIVE_TARGET,), prepare=_native_available)
@@ -175,6 +175,8 @@ def _moments_fn(key):
     model = _bound_model(key)
 
     def f(design, prior, flat):
+        import numpyro  # numpyro only where the program is traced
+
         def one(draw):
             tr = numpyro.handlers.trace(numpyro.handlers.substitute(numpyro.handlers.seed(model, 0), data=draw)).get_trace(
                 design, prior, observations=design.value)

@@ -19,7 +19,6 @@ import warnings
 import jax
 import jax.numpy as jnp
 import numpy as np
-from numpyro.infer import MCMC, NUTS
 
 from stiffbayes._traces import traced
 from stiffbayes.errors import ConfigurationError
@@ -46,10 +45,10 @@ def _nuts_runner(tools_key, num_samples, num_warmup, dense_mass, target_accept_p
     same padded shapes runs without compiling. Warmup (step size by dual averaging,
     dense mass matrix by Welford windows) is the same as numpyro's ``MCMC``.
     """
-    from numpyro.infer.hmc import hmc
-
     def one(design, prior, u0, rng):
-        # the tools only now, when the driver is traced (a warm process loads it from disk)
+        from numpyro.infer.hmc import hmc  # numpyro too: a warm process loads the driver from disk
+
+        # the tools only now, when the driver is traced
         init_kernel, sample_kernel = hmc(potential_fn_gen=_tools(tools_key)["pe_gen"], algo="NUTS")
         args, kw = (design, prior), {"observations": design.value}
         state = init_kernel(
@@ -121,6 +120,8 @@ def _nuts(design, prior, cfg, num_chains, num_samples, num_warmup, seed, progres
 def _nuts_mcmc(design, prior, cfg, num_chains, num_samples, num_warmup, seed, progress, *, chain_method, dense_mass,
                target_accept_prob, max_tree_depth):
     """numpyro's ``MCMC`` driver (for ``chain_method="parallel"``/``"sequential"``)."""
+    from numpyro.infer import MCMC, NUTS
+
     if chain_method not in ("parallel", "sequential"):
         raise ConfigurationError(f"option 'chain_method': must be vectorized, parallel or sequential, got {chain_method!r}")
     kernel = NUTS(cfg.model(), dense_mass=bool(dense_mass), target_accept_prob=float(target_accept_prob), max_tree_depth=int(max_tree_depth))

@@ -45,8 +45,6 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import numpyro
-import numpyro.distributions as dist
 
 from stiffbayes._buckets import MIN_BUCKET, bucket
 from stiffbayes.errors import ConfigurationError, DataError
@@ -592,6 +590,8 @@ def predict_mean(design: Design, log_k, load_scale=None, *, forward: str = "line
 
 def _compliance_prior_logdensity(prior: Prior, log_k):
     r"""log N(x; m, v) + log|dx/dθ| for x = e^{-θ} (truncation to x > 0 is implicit)."""
+    import numpyro.distributions as dist  # numpyro only where a model is traced (a warm process loads programs)
+
     mu, s = prior.log_k_mean, prior.log_k_sd
     mean = jnp.exp(-mu + 0.5 * s**2)
     sd = mean * jnp.sqrt(jnp.expm1(s**2))
@@ -601,6 +601,8 @@ def _compliance_prior_logdensity(prior: Prior, log_k):
 
 def _sigma_prior(prior: Prior, design: Design):
     """σ prior of the inferred sensors, per ``design.infer_override`` (traceable)."""
+    import numpyro.distributions as dist
+
     idx = design.infer_override
     if prior.sigma_overrides:
         o_med = jnp.asarray([o[1] for o in prior.sigma_overrides])
@@ -637,6 +639,11 @@ def stiffness_model(
     ``model`` / ``nuisance``: :mod:`stiffbayes.inference.models` (``"vjm"`` and no
     nuisance: the model above, unchanged; the others need ``design.extra``).
     """
+    import numpyro
+
+
+    import numpyro.distributions as dist
+
     n = design.H.shape[1]
     if prior.space == "log_k":
         log_k = numpyro.sample("log_k", dist.Normal(prior.log_k_mean, prior.log_k_sd).to_event(1))

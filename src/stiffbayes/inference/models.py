@@ -55,8 +55,6 @@ from types import SimpleNamespace
 import jax
 import jax.numpy as jnp
 import numpy as np
-import numpyro
-import numpyro.distributions as dist
 
 from stiffbayes.errors import ConfigurationError
 
@@ -283,6 +281,9 @@ def attach_model(design, arrays, sensors, *, model="vjm", nuisance=(), links=Non
 # ------------------------------------------------------------------ the model
 def model_mean(design, log_k, load_scale, *, model="vjm", nuisance=()):
     """Noise-free readings (M,) of ``model`` with its nuisance terms; samples their sites (numpyro)."""
+    import numpyro  # numpyro only where a model is traced (a warm process loads programs)
+    import numpyro.distributions as dist
+
     ex = design.extra or {}
     x = jnp.exp(-log_k)
     c = jnp.ones(design.value.shape[0]) if load_scale is None else load_scale[design.load_case]

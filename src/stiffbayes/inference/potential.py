@@ -21,9 +21,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import numpyro
 from jax.flatten_util import ravel_pytree
-from numpyro.infer.util import initialize_model
 
 from stiffbayes.inference.model import Design, stiffness_model
 from stiffbayes.inference.models import EXTRA_SITES
@@ -90,6 +88,9 @@ def _model_info(design, prior, cfg):
     tools = _TOOLS.get(key)
     if tools is not None:
         return tools
+    import numpyro  # here: a warm process, whose programs come from disk, never imports numpyro
+    from numpyro.infer.util import initialize_model
+
     model = cfg.model()
     info = initialize_model(
         jax.random.PRNGKey(0),
