@@ -20,16 +20,14 @@ from stiffbayes.design import criteria as _criteria
 from stiffbayes.design.criteria import (
     _LINEAR_KINDS,
     CRITERIA,
-    _candidates,
     _Context,
     _context,
-    _draws,
     _eval_h,
     _load_arrays,
+    _prepare,
     _sensor_tuple,
     _task_matrix,
     _whitened_design,
-    posterior_covariance,
 )
 from stiffbayes.errors import ConfigurationError
 from stiffbayes.hardware.safety import pose_ok
@@ -97,12 +95,7 @@ def refine_candidates(kind: str, draws, robot, sensors, q0, loads, load_index, e
     lin_kind = "D" if kind == "eig" else kind
     if lin_kind not in _LINEAR_KINDS:
         raise ConfigurationError(f"argument 'criterion': must be one of {', '.join(CRITERIA)}, got {kind!r}")
-    n = robot.n_joints
-    d = _draws(draws, n)
-    sens, _ = _sensor_tuple(sensors)
-    q0 = _candidates(q0, n)
-    force, offset = _load_arrays(robot, loads)
-    c = posterior_covariance(d, cov)
+    d, sens, _, q0, force, offset, c = _prepare(draws, robot, sensors, q0, loads, cov)
     ctx = _context(lin_kind, d, c, _task_matrix(robot, task) if lin_kind == "task" else None, target_sd, load_sd)
     margin = float(envelope.joint_margin) + 1e-9
     lo = np.maximum(np.asarray(robot.lower) + margin, q0 - radius)
