@@ -32,7 +32,7 @@ from stiffbayes.hardware.ur_pose import ur_pose_to_matrix
 from stiffbayes.testing.fake_serial import FakeSerialDevice, PoseWire
 from stiffbayes.testing.fake_ur import CONTROL_PORT, RTDE_PORT, control_request
 from stiffbayes.testing.fake_ur.client import _ports_free, _random_loopback
-from fake_rig import ANCHOR, L_WIRE, OFFSET, V_SUPPLY, wire_rig_head
+from fake_rig import ANCHOR, L_WIRE, OFFSET, V_SUPPLY, campaign_toml, wire_rig_head
 
 pytestmark = pytest.mark.slow
 
@@ -60,21 +60,7 @@ n_average = 5
 timeout_s = 0.5
 """
 
-CAMPAIGN = """
-store = "cli.db"
-rig = "rig.toml"
-[campaign]
-strategy = "random"
-target = 0.3
-max_experiments = 6
-seed = 3
-n_candidates = 256
-n_draws = 16
-laplace_draws = 1000
-final_method = "laplace"
-refine = false
-settle_timeout_s = 10.0
-"""
+CAMPAIGN = campaign_toml("cli.db", seed=3, max_experiments=6)
 
 
 def _cli() -> list[str]:

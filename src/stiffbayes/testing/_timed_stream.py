@@ -11,6 +11,7 @@ its sample bytes (``_sample``), its garbage (``_garbage``), when it sends nothin
 
 from __future__ import annotations
 
+import abc
 import collections
 import heapq
 import threading
@@ -19,7 +20,7 @@ import time
 import numpy as np
 
 
-class TimedStream:
+class TimedStream(abc.ABC):
     """Base of a fake instrument's sample stream (module docstring)."""
 
     #: the attributes :meth:`set` may change at run time
@@ -79,20 +80,25 @@ class TimedStream:
         return self.clock_offset_s + self.clock_rate * (t - self._t0) + self._jump
 
     # ----------------------------------------------------------- the instrument's part
-    def _quiet(self) -> bool:  # pragma: no cover - each fake says
-        raise NotImplementedError
+    @abc.abstractmethod
+    def _quiet(self) -> bool:  # each fake's own
+        ...
 
-    def _garbage(self) -> bytes:  # pragma: no cover
-        raise NotImplementedError
+    @abc.abstractmethod
+    def _garbage(self) -> bytes:  # each fake's own
+        ...
 
-    def _sample(self, t_exp: float) -> bytes:  # pragma: no cover
-        raise NotImplementedError
+    @abc.abstractmethod
+    def _sample(self, t_exp: float) -> bytes:  # each fake's own
+        ...
 
-    def _counted(self) -> None:  # pragma: no cover
-        raise NotImplementedError
+    @abc.abstractmethod
+    def _counted(self) -> None:  # each fake's own
+        ...
 
-    def _deliver(self, due: list) -> None:  # pragma: no cover
-        raise NotImplementedError
+    @abc.abstractmethod
+    def _deliver(self, due: list) -> None:  # each fake's own
+        ...
 
     # ----------------------------------------------------------------- thread
     def _stream(self) -> None:
