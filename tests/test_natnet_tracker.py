@@ -202,6 +202,7 @@ def test_faults_each_end_in_one_line_and_the_next_read_recovers(server, truth):
             ("not tracked", lambda: server.untrack(True), lambda: server.untrack(False)),
         ]:
             inject()
+            time.sleep(server.latency_s + 2.0 / server.rate_hz)  # frames already on their way when the fault began are not it
             with pytest.raises(HardwareError, match=message) as info:
                 tr.read()
             assert "\n" not in str(info.value) and f"127.0.0.1:{server.command_port}" in str(info.value)
