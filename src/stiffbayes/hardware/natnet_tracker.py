@@ -270,12 +270,12 @@ class NatNetTracker:
     # ------------------------------------------------------------------ reading
     def read(self) -> np.ndarray:
         """The averaged reading of ``n_average`` fresh frames, base frame, SI: (6,) or (3,)."""
-        t_call = time.monotonic()
+        t_call, counts0 = time.monotonic(), self.samples.counts()
         if self._client is None:
             self.open()  # after a failure: a new connection (Motive may have been restarted)
         try:
             x = self.samples.take(self.settings.n_average, t_call, self.settings.timeout_s, who=self.who,
-                                  max_bad=self.settings.max_bad)
+                                  max_bad=self.settings.max_bad, counts0=counts0)
         except HardwareError:
             self.close()  # the next read reconnects
             raise

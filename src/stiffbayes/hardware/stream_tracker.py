@@ -233,13 +233,13 @@ class StreamTracker:
     # ------------------------------------------------------------------ reading
     def read(self) -> np.ndarray:
         """The averaged reading of ``n_average`` fresh samples, base frame, SI: (6,) or (3,)."""
-        t_call = time.monotonic()
+        t_call, counts0 = time.monotonic(), self.samples.counts()
         if self._sock is None or self.samples.lost_reason is not None:
             self.close()
             self.open()  # a dropped connection: reconnect (HardwareError if the adapter is gone)
         try:
             x = self.samples.take(self.settings.n_average, t_call, self.settings.timeout_s, who=self.who,
-                                  max_bad=self.settings.max_bad)
+                                  max_bad=self.settings.max_bad, counts0=counts0)
         except HardwareError:
             self.close()
             raise

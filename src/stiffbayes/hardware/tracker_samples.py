@@ -32,7 +32,10 @@ clocks drift < 50 ppm): a stream that suddenly lags (a backlog) keeps the earlie
 smaller offset and its samples look as old as they are; a steady drift of the
 instrument's clock is followed. A constant latency cannot be told from an offset (declare
 it as ``latency_s``). The estimate is trusted once the stream has run ``clock_warmup_s``
-(default 0.25 s) since it was (re)connected.
+(default 0.25 s) since it was (re)connected; the time-out of a read that had to wait for
+that trust counts from it (a read that reconnects waits the connection, the warm-up and
+then at most ``timeout_s``), so a slow reconnection cannot fail a read whose samples
+would have come in time.
 
 Averaging and outliers: :func:`robust_pose_mean`, the serial sensor's median/MAD rule
 (:func:`stiffbayes.hardware.serial_sensor.robust_mean`) per component; a sample out on
@@ -250,16 +253,29 @@ class TrackerSamples:
             self.lost_reason = reason
             self._cond.notify_all()
 
-    def take(self, n: int, t_call: float, timeout_s: float, *, who: str, max_bad: int) -> np.ndarray:
+    def counts(self) -> tuple[int, int, int, int]:
+        """(frames, stale, malformed, untracked) so far: a :meth:`take`'s starting point."""
+        with self._cond:
+            return (self.n_frames, self.n_stale, self.n_bad, self.n_untracked)
+
+    def take(self, n: int, t_call: float, timeout_s: float, *, who: str, max_bad: int,
+             counts0: tuple[int, int, int, int] | None = None) -> np.ndarray:
         """``n`` fresh samples (n, 7 or 3), taken after host time ``t_call``, within ``timeout_s``.
+
+        The time-out runs from ``t_call``, or from the moment the clock estimate became
+        trusted when that came later (a reconnection: module docstring). ``counts0``:
+        :meth:`counts` at ``t_call``, when a reconnection came between (what the error
+        message counts).
 
         Raises HardwareError (one line, naming ``who``): the link lost, too many
         malformed packets, or not enough fresh samples (what arrived instead is said).
         """
-        deadline = t_call + timeout_s
         with self._cond:
-            c0 = (self.n_frames, self.n_stale, self.n_bad, self.n_untracked)
+            c0 = counts0 or (self.n_frames, self.n_stale, self.n_bad, self.n_untracked)
             while True:
+                deadline = t_call + timeout_s
+                if self.clock.since is not None:  # the wait for trust does not count against the time-out
+                    deadline = max(deadline, self.clock.since + self.clock.warmup_s + timeout_s)
                 if self.lost_reason is not None:
                     raise HardwareError(f"{who}: {self.lost_reason}")
                 if self.n_bad - c0[2] > max_bad:
