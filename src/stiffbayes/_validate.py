@@ -7,12 +7,26 @@ import numpy as np
 
 from stiffbayes.errors import ConfigurationError
 
-__all__ = ["as_finite_array", "check_last_dim", "is_traced", "vector3"]
+__all__ = ["as_finite_array", "check_last_dim", "device_array", "is_traced", "vector3"]
 
 
 def is_traced(*xs) -> bool:
     """Whether any leaf of ``xs`` is a JAX tracer (inside jit/vmap/grad: no value checks then)."""
     return any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(xs))
+
+
+def device_array(x, dtype=None):
+    """``x`` as a JAX array, as ``jnp.asarray(x, dtype)``, without compiling anything.
+
+    ``jnp.asarray`` of a NumPy value stages a one-operation program per shape and dtype
+    (~10 ms each in a fresh process, even from the compilation cache); a model, robot or
+    design built from files does dozens. For a concrete value this copies it with
+    ``jax.device_put`` instead (same dtype: x64 is on); a JAX array or tracer goes
+    through ``jnp.asarray``.
+    """
+    if isinstance(x, jax.Array):
+        return jax.numpy.asarray(x, dtype=dtype)
+    return jax.device_put(np.asarray(x, dtype=dtype))
 
 
 def vector3(x, name: str, where: str) -> np.ndarray:

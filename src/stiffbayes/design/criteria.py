@@ -74,6 +74,7 @@ import numpy as np
 
 from stiffbayes._buckets import bucket, pad_rows
 from stiffbayes._traces import traced
+from stiffbayes._validate import device_array, is_traced
 from stiffbayes.kinematics._native import TARGET as _NATIVE_TARGET
 from stiffbayes.kinematics._native import available as _native_available
 from stiffbayes.errors import ConfigurationError
@@ -138,7 +139,11 @@ def _load_arrays(robot, loads) -> tuple[jnp.ndarray, jnp.ndarray]:
     if not loads:
         raise ConfigurationError("argument 'loads': no load case given")
     fs, rs = zip(*(force_and_offset(robot, l) for l in loads))
-    return jnp.stack([jnp.asarray(f, dtype=jnp.float64) for f in fs]), jnp.stack([jnp.asarray(r, dtype=jnp.float64) for r in rs])
+    if is_traced(fs, rs):
+        return jnp.stack([jnp.asarray(f, dtype=jnp.float64) for f in fs]), jnp.stack([jnp.asarray(r, dtype=jnp.float64) for r in rs])
+    # concrete loads: stacked by NumPy (eager jnp.stack compiles a program per count)
+    return (device_array(np.stack([np.asarray(f, dtype=np.float64) for f in fs])),
+            device_array(np.stack([np.asarray(r, dtype=np.float64) for r in rs])))
 
 
 def _draws(draws, n: int, name: str = "draws") -> np.ndarray:
@@ -332,8 +337,8 @@ def _context(kind: str, draws: np.ndarray, cov: np.ndarray, task_h=None, target_
     ls = float(load_sd)
     if not (np.isfinite(ls) and ls >= 0.0):
         raise ConfigurationError(f"argument 'load_sd': must be a number >= 0 (sd of the load factor), got {load_sd!r}")
-    return _Context(x=jnp.asarray(x), cov=jnp.asarray(cov), v_sig=jnp.asarray(_pack(sig_s)), v_q=jnp.asarray(_pack(q_s)), w=jnp.asarray(w),
-                    t2=jnp.asarray(t2), load_var=jnp.asarray(ls * ls))
+    return _Context(x=device_array(x), cov=device_array(cov), v_sig=device_array(_pack(sig_s)), v_q=device_array(_pack(q_s)),
+                    w=device_array(w), t2=device_array(t2), load_var=device_array(ls * ls))
 
 
 def _eval_h(kind: str, h, ctx: _Context):
@@ -435,7 +440,7 @@ def _prepare(draws, robot, sensors, q, loads, cov):
 
 def _padded(qa: np.ndarray) -> jnp.ndarray:
     """Candidates padded to a bucket size (few compiled shapes; the caller slices ``[:C]``)."""
-    return jnp.asarray(pad_rows(qa, bucket(qa.shape[0])))
+    return device_array(pad_rows(qa, bucket(qa.shape[0])))
 
 
 def _linear(kind, draws, robot, sensors, q, loads, cov, batch_size, task_h=None, target_sd=None, load_sd: float = 0.0):

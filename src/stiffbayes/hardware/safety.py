@@ -215,7 +215,8 @@ def pose_ok(robot: Robot, envelope: Envelope, q):
     batch, flat = qa.shape[:-1], qa.reshape((-1, qa.shape[-1]))
     b = flat.shape[0]
     mask, codes = _pose_codes_traced(robot, envelope, pad_rows(flat, bucket(b)))
-    return mask[:b].reshape(batch), codes[:b].reshape(batch)
+    # sliced as NumPy: an eager slice of a JAX array compiles a program per shape
+    return np.asarray(mask)[:b].reshape(batch), np.asarray(codes)[:b].reshape(batch)
 
 
 _pose_codes_traced = traced("pose-codes", _pose_codes, custom_calls=(_NATIVE_TARGET,), prepare=_native_available)

@@ -68,6 +68,7 @@ import numpy as np
 # scipy.special, not scipy.stats: the same functions (stats calls these), without ~0.5 s of import in every fit
 from scipy import special
 
+from stiffbayes._validate import device_array
 from stiffbayes.errors import ConfigurationError
 from stiffbayes.inference.loo import (
     _psis_residuals,
@@ -268,7 +269,7 @@ def experiment_covariates(robot, q, wrench):
     size = max(int(bucket(e)), e)
     qp = np.concatenate([q, np.repeat(q[:1], size - e, axis=0)]) if size > e else q
     wp = np.concatenate([w, np.zeros((size - e, 6))]) if size > e else w
-    tg, tl = _COV_JIT(robot, jnp.asarray(qp), jnp.asarray(wp))
+    tg, tl = _COV_JIT(robot, device_array(qp), device_array(wp))
     return np.asarray(tg)[:e], np.asarray(tl)[:e], np.linalg.norm(w[:, :3], axis=1)
 
 

@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from stiffbayes._traces import traced
+from stiffbayes._validate import device_array
 from stiffbayes.inference.model import Design
 from stiffbayes.inference.models import EXTRA_SITES
 from stiffbayes.inference.potential import _bound_model
@@ -227,6 +228,6 @@ def _log_likelihood(design, prior, cfg, samples):
             part = v[start:stop]
             if part.shape[0] < _LL_CHUNK:
                 part = np.concatenate([part, np.repeat(part[:1], _LL_CHUNK - part.shape[0], axis=0)])
-            chunk[k] = jnp.asarray(part)
+            chunk[k] = device_array(part)
         out[start:stop] = np.asarray(fn(design, prior, chunk))[: stop - start][:, rows]
     return out.reshape(c, d, -1)

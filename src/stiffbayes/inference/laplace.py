@@ -110,7 +110,7 @@ class LaplaceState(eqx.Module):
 def _laplace_core(tools_key, num_draws, max_steps, importance):
     spread = PSIS_SPREAD if importance else 1.0
 
-    def core(design, prior, u0, rng):
+    def core(design, prior, u0, seed):
         # the tools only now, when the program is traced (a warm process loads it from disk)
         tools = _tools(tools_key)
         potential, constrain = tools["potential"], tools["constrain"]
@@ -125,7 +125,7 @@ def _laplace_core(tools_key, num_draws, max_steps, importance):
         floor = 1e-12 * jnp.max(jnp.abs(evals))
         evals = jnp.where(evals > floor, evals, floor)
         cov = (evecs / evals) @ evecs.T
-        z = jax.random.normal(rng, (num_draws, u.shape[0]))
+        z = jax.random.normal(jax.random.PRNGKey(seed), (num_draws, u.shape[0]))  # the key in the program: no eager PRNGKey
         draws_u = u + spread * (z / jnp.sqrt(evals)) @ evecs.T
         draws = jax.vmap(lambda v: constrain(design, prior, v))(draws_u)
         ok = sol.result == optx.RESULTS.successful
@@ -166,7 +166,7 @@ def laplace_fit(design: Design, prior: Prior, *, num_draws: int = 4000, seed: in
         u0 = jnp.asarray(u0)
     use_is = bool(design.infer_names) if importance is None else bool(importance)
     core = _laplace_core(key, int(num_draws), int(max_steps), use_is)
-    u, cov, draws, ok, steps, pe, log_w = core(design, prior, u0, jax.random.PRNGKey(seed))
+    u, cov, draws, ok, steps, pe, log_w = core(design, prior, u0, np.int64(seed))
     khat = ess = None
     if use_is:
         draws, khat, ess = _psis_resample(draws, np.asarray(log_w), seed)

@@ -71,8 +71,14 @@ def _nuts_runner(tools_key, num_samples, num_warmup, dense_mass, target_accept_p
         z, div, steps = jax.tree_util.tree_map(lambda a: a[num_warmup:], (z, div, steps))
         return z, div, steps, state.adapt_state.step_size
 
+    def chains(design, prior, u0, seed):
+        # the chains' keys inside the program: eager PRNGKey/split would compile two more
+        num_chains = jax.tree_util.tree_leaves(u0)[0].shape[0]
+        keys = jax.random.split(jax.random.PRNGKey(seed), num_chains)
+        return jax.vmap(one, in_axes=(None, None, 0, 0))(design, prior, u0, keys)
+
     # traced once per machine and version (stiffbayes._traces), compiled once (the XLA cache)
-    return traced("nuts", jax.vmap(one, in_axes=(None, None, 0, 0)),
+    return traced("nuts", chains,
                   static=(tools_key, num_samples, num_warmup, dense_mass, target_accept_prob, max_tree_depth),
                   custom_calls=(_NATIVE_TARGET,), prepare=_native_available)
 
@@ -101,12 +107,11 @@ def _nuts(design, prior, cfg, num_chains, num_samples, num_warmup, seed, progres
     runner = _nuts_runner(_defer_tools(design, prior, cfg), int(num_samples), int(num_warmup), bool(dense_mass),
                           float(target_accept_prob), int(max_tree_depth))
     init = _jitter(_add_load_scale(_initial_point(design, prior), design, cfg), num_chains, seed)
-    keys = jax.random.split(jax.random.PRNGKey(seed), num_chains)
     t0 = time.perf_counter()
     if progress:
         print(f"NUTS: {num_chains} chains x ({num_warmup} warmup + {num_samples} draws), vectorized ...", file=sys.stderr, flush=True)
-    z, div, steps, eps = runner(design, prior, init, keys)
-    flat = {k: v.reshape((num_chains * num_samples,) + v.shape[2:]) for k, v in z.items()}
+    z, div, steps, eps = runner(design, prior, init, np.int64(seed))
+    flat = {k: np.asarray(v).reshape((num_chains * num_samples,) + v.shape[2:]) for k, v in z.items()}
     cons = _constrain(design, prior, cfg, flat)
     samples = {k: np.asarray(v).reshape((num_chains, num_samples) + np.asarray(v).shape[1:]) for k, v in cons.items() if k in LATENT_SITES}
     if progress:

@@ -47,6 +47,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from stiffbayes._buckets import MIN_BUCKET, bucket
+from stiffbayes._validate import device_array
 from stiffbayes.errors import ConfigurationError, DataError
 from stiffbayes.inference.priors import Prior
 
@@ -286,14 +287,14 @@ def design_from_rows(
     def padrows(a, fill):
         out = np.full((size,) + a.shape[1:], fill, dtype=a.dtype)
         out[:m] = a
-        return jnp.asarray(out)
+        return device_array(out)
 
     def padexp(a):
         out = np.zeros((e_size,) + a.shape[1:], dtype=a.dtype)
         out[: a.shape[0]] = a
         if a.shape[0] and e_size > a.shape[0]:
             out[a.shape[0]:] = a[0]  # a valid pose, never read (keeps the exact solver finite)
-        return jnp.asarray(out)
+        return device_array(out)
 
     return Design(
         H=padrows(H, 0.0),
@@ -302,11 +303,11 @@ def design_from_rows(
         sigma=padrows(np.where(known, sigma, 1.0), 1.0),
         sigma_known=padrows(known, True),
         sigma_slot=padrows(slot, 0),
-        infer_override=jnp.asarray(infer_override),
+        infer_override=device_array(infer_override),
         load_case=padrows(load_case, 0),
-        load_case_real=jnp.asarray(np.arange(l_size) < n_cases),
+        load_case_real=device_array(np.arange(l_size) < n_cases),
         mask=padrows(np.ones(m, bool), False),
-        identified=jnp.asarray(ident),
+        identified=device_array(ident),
         experiment=padrows(experiment, 0),
         component=padrows(component, 0),
         q=padexp(q),
@@ -400,7 +401,7 @@ def design_rows(robot, sensor, q, wrench) -> np.ndarray:
     size = bucket_size(e)
     qp = np.concatenate([q, np.repeat(q[:1], size - e, axis=0)]) if size > e else q
     wp = np.concatenate([wrench, np.zeros((size - e, 6))]) if size > e else wrench
-    return np.asarray(_DM_JIT(robot, sensor, jnp.asarray(qp), jnp.asarray(wp)))[:e]
+    return np.asarray(_DM_JIT(robot, sensor, device_array(qp), device_array(wp)))[:e]
 
 
 def design_from_arrays(

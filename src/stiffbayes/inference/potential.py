@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
+from stiffbayes._validate import device_array
 from stiffbayes.inference.model import Design, stiffness_model
 from stiffbayes.inference.models import EXTRA_SITES
 from stiffbayes.inference.priors import Prior, compliance_moments
@@ -216,4 +217,4 @@ def _add_load_scale(u, design, cfg):
 
 def _jitter(u, num_chains, seed, scale=0.05):
     rng = np.random.default_rng(seed + 7919)
-    return {k: jnp.asarray(v[None] + scale * rng.standard_normal((num_chains,) + v.shape)) for k, v in u.items()}
+    return {k: device_array(np.asarray(v)[None] + scale * rng.standard_normal((num_chains,) + np.shape(v))) for k, v in u.items()}

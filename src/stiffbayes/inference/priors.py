@@ -32,6 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from stiffbayes._validate import device_array
 from stiffbayes.errors import ConfigurationError
 
 __all__ = [
@@ -164,10 +165,10 @@ class Prior(eqx.Module):
             med = float(_positive_vector(med, f"sigma.{name}.median", 1)[0])
             lsd = float(_positive_vector(lsd, f"sigma.{name}.log_sd", 1)[0])
             overrides.append((str(name), med, lsd))
-        self.log_k_mean = jnp.asarray(mean)
-        self.log_k_sd = jnp.asarray(sd)
-        self.sigma_median = jnp.asarray(float(smed[0]))
-        self.sigma_log_sd = jnp.asarray(float(ssd[0]))
+        self.log_k_mean = device_array(mean)
+        self.log_k_sd = device_array(sd)
+        self.sigma_median = device_array(float(smed[0]))
+        self.sigma_log_sd = device_array(float(ssd[0]))
         self.sigma_family = sigma_family
         self.space = space
         self.sigma_overrides = tuple(overrides)

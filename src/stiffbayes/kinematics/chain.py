@@ -416,7 +416,9 @@ def _batched(core, *, native=None):
             # cache keeps them; rows are independent, so the real rows' results do not
             # depend on the padding) and run through the traced program (no re-tracing
             # in a warm process, stiffbayes._traces)
-            out = program(_shared(robot), pad_rows(flat, bucket(b) if b > 1 else 1))[:b]
+            out = program(_shared(robot), pad_rows(flat, bucket(b) if b > 1 else 1))
+            if out.shape[0] != b:  # sliced on the host: an eager slice compiles a program per shape
+                out = jax.device_put(np.asarray(out)[:b])
         return out.reshape(batch + out.shape[1:])
 
     return run

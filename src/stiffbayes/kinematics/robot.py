@@ -26,6 +26,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
+from stiffbayes._validate import device_array
 from stiffbayes.errors import RobotDefinitionError
 from stiffbayes.kinematics.transforms import rot_x, rot_z, translation
 
@@ -146,19 +147,19 @@ class Robot(eqx.Module):
                 raise RobotDefinitionError(f"{where}: {nm!r} is not a rigid transform (rotation part not orthonormal)")
         gravity = _arr(gravity, "gravity", (3,), where=where)
         return cls(
-            placements=jnp.asarray(placements),
-            axes=jnp.asarray(axes),
-            offsets=jnp.asarray(offsets),
-            base=jnp.asarray(base),
-            tool=jnp.asarray(tool),
-            lower=jnp.asarray(lower),
-            upper=jnp.asarray(upper),
-            velocity_max=jnp.asarray(velocity_max),
-            masses=jnp.asarray(masses),
-            coms=jnp.asarray(coms),
-            gravity=jnp.asarray(gravity),
+            placements=device_array(placements),
+            axes=device_array(axes),
+            offsets=device_array(offsets),
+            base=device_array(base),
+            tool=device_array(tool),
+            lower=device_array(lower),
+            upper=device_array(upper),
+            velocity_max=device_array(velocity_max),
+            masses=device_array(masses),
+            coms=device_array(coms),
+            gravity=device_array(gravity),
             payload_max=float(payload_max),
-            nominal_stiffness=jnp.asarray(nominal_stiffness),
+            nominal_stiffness=device_array(nominal_stiffness),
             name=str(name),
             source=str(source),
         )

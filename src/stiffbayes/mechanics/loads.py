@@ -26,7 +26,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from stiffbayes._validate import is_traced, vector3
+from stiffbayes._validate import device_array, is_traced, vector3
 from stiffbayes.errors import ConfigurationError, DataError
 from stiffbayes.kinematics.chain import fk
 
@@ -106,8 +106,8 @@ class HangingMass(eqx.Module):
         if m < 0:
             raise ConfigurationError(f"{where}: argument 'mass' must be >= 0 kg, got {m}")
         r = vector3(offset_tool, "offset_tool", where)
-        self.mass = jnp.asarray(m, dtype=jnp.float64)
-        self.offset_tool = jnp.asarray(r)
+        self.mass = device_array(m, dtype=np.float64)
+        self.offset_tool = device_array(r)
         self.label = label if label else f"{m:.6g} kg at {_fmt(r)} m (tool)"
 
     @property
@@ -158,10 +158,10 @@ class ForcePull(eqx.Module):
         p = _scalar(payload, "payload", where=where)
         if p < 0:
             raise ConfigurationError(f"{where}: argument 'payload' must be >= 0 kg, got {p}")
-        self.force = jnp.asarray(f, dtype=jnp.float64)
-        self.direction_base = jnp.asarray(d)
-        self.offset_tool = jnp.asarray(r)
-        self.payload = jnp.asarray(p, dtype=jnp.float64)
+        self.force = device_array(f, dtype=np.float64)
+        self.direction_base = device_array(d)
+        self.offset_tool = device_array(r)
+        self.payload = device_array(p, dtype=np.float64)
         self.label = label if label else f"pull {f:.6g} N along {_fmt(d)} (base) at {_fmt(r)} m (tool)"
 
     @property
@@ -186,8 +186,12 @@ def force_and_offset(robot, load):
         z = jnp.zeros(3)
         return z, z
     if isinstance(load, HangingMass):
+        if not is_traced(load.mass, robot.gravity):  # NumPy: an eager jnp product compiles a program
+            return np.asarray(load.mass) * np.asarray(robot.gravity), load.offset_tool
         return load.mass * jnp.asarray(robot.gravity), load.offset_tool
     if isinstance(load, ForcePull):
+        if not is_traced(load.force, load.direction_base):
+            return np.asarray(load.force) * np.asarray(load.direction_base), load.offset_tool
         return load.force * load.direction_base, load.offset_tool
     raise ConfigurationError(f"argument 'load': expected HangingMass, ForcePull or None, got {type(load).__name__}")
 
@@ -195,12 +199,14 @@ def force_and_offset(robot, load):
 def wrench_from_pose(tcp_pose, force_base, offset_tool):
     r"""Wrench [f; (R r) × f] at the TCP (base frame) for a world-fixed force at a tool point.
 
-    ``tcp_pose`` (..., 4, 4); returns (..., 6).
+    ``tcp_pose`` (..., 4, 4); returns (..., 6), NumPy for concrete inputs (eager jnp
+    operations would each compile a program), JAX inside a trace.
     """
-    rot = tcp_pose[..., :3, :3]
-    r_base = jnp.einsum("...ij,j->...i", rot, offset_tool)
-    f = jnp.broadcast_to(force_base, r_base.shape)
-    return jnp.concatenate([f, jnp.cross(r_base, f)], axis=-1)
+    xp = jnp if is_traced(tcp_pose, force_base, offset_tool) else np
+    rot = xp.asarray(tcp_pose)[..., :3, :3]
+    r_base = xp.einsum("...ij,j->...i", rot, xp.asarray(offset_tool))
+    f = xp.broadcast_to(xp.asarray(force_base), r_base.shape)
+    return xp.concatenate([f, xp.cross(r_base, f)], axis=-1)
 
 
 def wrench_base(robot, load, q):
@@ -212,8 +218,10 @@ def wrench_base(robot, load, q):
     (seed 000 §5.3.1, appendix 7.3, eq. 120). Batched over the leading dims of ``q``;
     ``load=None`` gives zeros.
     """
-    q = jnp.asarray(q, dtype=jnp.float64)
-    if not is_traced(q):
+    if is_traced(q):
+        q = jnp.asarray(q, dtype=jnp.float64)
+    else:
+        q = np.asarray(q, dtype=np.float64)
         _check_q(robot, q)
     f, r = force_and_offset(robot, load)
     return wrench_from_pose(fk(robot, q), f, r)

@@ -40,7 +40,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from stiffbayes._validate import is_traced, vector3
+from stiffbayes._validate import device_array, is_traced, vector3
 from stiffbayes.errors import ConfigurationError, DataError
 from stiffbayes.kinematics.chain import fk, jacobian_base
 from stiffbayes.kinematics.transforms import log_so3, skew
@@ -83,13 +83,13 @@ def _sigma(sigma, where):
         raise ConfigurationError(f"{where}: argument 'sigma' must be a scalar, got shape {s.shape}")
     if not np.isfinite(s) or s < 0:
         raise ConfigurationError(f"{where}: argument 'sigma' must be finite and >= 0, got {float(s)}")
-    return jnp.asarray(float(s))
+    return device_array(float(s))
 
 
 def _offset(offset_tool, where):
     if is_traced(offset_tool):
         return jnp.asarray(offset_tool, dtype=jnp.float64)
-    return jnp.asarray(vector3(offset_tool, "offset_tool", where))
+    return device_array(vector3(offset_tool, "offset_tool", where))
 
 
 # ----------------------------------------------------------------------- sensor types
@@ -614,7 +614,7 @@ def sensor_to_dict(sensor: Sensor) -> dict:
     if isinstance(sensor, JointEncoders):
         out["n"] = sensor.n
     else:
-        out["offset"] = [float(x) for x in sensor.offset_tool]
+        out["offset"] = [float(x) for x in np.asarray(sensor.offset_tool)]
     if isinstance(sensor, WirePotentiometer):
         out["anchor"] = [float(x) for x in sensor.anchor_base]
         if sensor.range_m is not None:
