@@ -100,3 +100,20 @@ def test_console_script_and_module_subprocess(tmp_path):
     assert bad.returncode == 2
     assert bad.stderr.strip() == "stiffbayes: error: option --q: expected 6 values, got 2"
     assert bad.stdout == ""
+
+
+def test_the_console_entry_exits_quickly_but_like_a_normal_exit(tmp_path):
+    # stiffbayes.cli.run ends with os._exit after main(): the status, the streams and the
+    # atexit handlers must be as a normal interpreter exit leaves them
+    code = ("import atexit, sys\n"
+            "atexit.register(lambda: print('atexit ran', file=sys.stderr))\n"
+            "sys.argv = ['stiffbayes'] + sys.argv[1:]\n"
+            "from stiffbayes.cli import run\n"
+            "run()\n")
+    ok = subprocess.run([sys.executable, "-c", code, "fk", "ur5", "--q", "0,0,0,0,0,0", "--json"],
+                        capture_output=True, text=True, timeout=300)
+    assert ok.returncode == 0 and json.loads(ok.stdout)["position_m"]  # the whole document, flushed
+    assert ok.stderr.strip().endswith("atexit ran")
+    bad = subprocess.run([sys.executable, "-c", code, "fk", "ur5", "--q", "1,2"], capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 2 and bad.stdout == ""
+    assert bad.stderr.splitlines() == ["stiffbayes: error: option --q: expected 6 values, got 2", "atexit ran"]

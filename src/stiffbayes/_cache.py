@@ -79,17 +79,25 @@ def _cpu_fingerprint() -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:12]
 
 
-def _kernel_hash() -> str:
-    try:
-        from importlib.util import find_spec
+def _kernel_path() -> str | None:
+    """The compiled kernel's file, found without importing ``stiffbayes.kinematics``
+    (which imports jax: the console entry asks for this folder before jax is loaded)."""
+    from importlib.machinery import EXTENSION_SUFFIXES
 
-        spec = find_spec("stiffbayes.kinematics._kinematics_cpu")
-    except (ImportError, ValueError):
-        spec = None
-    if spec is None or not spec.origin or not os.path.isfile(spec.origin):
+    folder = Path(__file__).resolve().parent / "kinematics"
+    for suffix in EXTENSION_SUFFIXES:
+        path = folder / f"_kinematics_cpu{suffix}"
+        if path.is_file():
+            return str(path)
+    return None
+
+
+def _kernel_hash() -> str:
+    origin = _kernel_path()
+    if origin is None:
         return "nokernel"
     h = hashlib.sha256()
-    with open(spec.origin, "rb") as fh:
+    with open(origin, "rb") as fh:
         for chunk in iter(lambda: fh.read(1 << 20), b""):
             h.update(chunk)
     return h.hexdigest()[:12]

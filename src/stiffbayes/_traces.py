@@ -27,10 +27,13 @@ import threading
 from pathlib import Path
 from typing import Callable
 
-__all__ = ["traced", "memo", "source_fingerprint"]
+__all__ = ["memo", "prefetch", "source_fingerprint", "traced", "write_prefetch"]
 
 _lock = threading.Lock()
 _memory: dict[str, object] = {}
+_compiled: dict[str, object] = {}  # key -> the program compiled for its shapes (this process)
+_pending: dict[str, threading.Event] = {}  # key -> set when the thread preparing it is done
+_used: dict[str, str] = {}  # key -> file name of each program this process ran, in order (write_prefetch)
 _fingerprint: str | None = None
 _DISTS = ("jax", "jaxlib", "numpyro", "optimistix", "equinox", "lineax", "stiffbayes")
 
@@ -115,12 +118,15 @@ def traced(name: str, fn: Callable, *, static=(), custom_calls: tuple[str, ...] 
 
     def call(*args):
         import jax
-        import jax.numpy as jnp
+        import numpy as np
 
         if prepare is not None:
             prepare()
         leaves, treedef = jax.tree_util.tree_flatten(args)
-        leaves = [jnp.asarray(x) for x in leaves]
+        # device_put, not jnp.asarray: jnp.asarray of a NumPy array compiles (and loads from
+        # the cache) a one-operation executable per shape and dtype, ~10 ms each in a fresh
+        # process; device_put only copies. Same dtypes (x64 on), same values.
+        leaves = [x if isinstance(x, jax.Array) else jax.device_put(np.asarray(x)) for x in leaves]
         avals = tuple((tuple(x.shape), str(x.dtype)) for x in leaves)
         key = _key(name, static, treedef, avals)
         exp = _memory.get(key)
@@ -143,12 +149,153 @@ def traced(name: str, fn: Callable, *, static=(), custom_calls: tuple[str, ...] 
                             _store(path, exp)
                     _memory[key] = exp
         keys.add(key)
-        return exp.call(*leaves)
+        if any(isinstance(x, jax.core.Tracer) for x in leaves):  # inside a trace: the exported call itself
+            return exp.call(*leaves)
+        if key not in _used:
+            with _lock:
+                _used.setdefault(key, f"{name}-{key}.exported")
+        return _executable(key, exp)(*leaves)
 
     call.__name__ = name
     call.__wrapped__ = fn
     call._cache_size = lambda: len(keys)  # distinct traced signatures (as jax.jit's _cache_size)
     return call
+
+
+def _executable(key: str, exp):
+    """The compiled program of ``exp`` for these argument shapes (one per key and process).
+
+    Compiled ahead of time (``jax.jit(exp.call).lower(...).compile()``: the executable
+    comes from the persistent cache when it is warm) so that a :func:`prefetch` thread
+    can prepare it before the program is first called; a call that finds its program
+    being prepared by that thread waits for it instead of loading it twice.
+    """
+    c = _compiled.get(key)
+    if c is not None:
+        return c
+    with _lock:
+        c = _compiled.get(key)
+        if c is not None:
+            return c
+        busy = _pending.get(key)
+        if busy is None:
+            busy = _pending[key] = threading.Event()
+            mine = True
+        else:
+            mine = False
+    if not mine:
+        busy.wait()
+        c = _compiled.get(key)
+        if c is not None:
+            return c
+        with _lock:  # the prefetch failed: compile it here
+            busy = _pending.setdefault(key, threading.Event())
+    try:
+        c = _compiled[key] = _compile(exp)
+        return c
+    finally:
+        with _lock:
+            _pending.pop(key, None)
+        busy.set()
+
+
+def _compile(exp):
+    import jax
+
+    return jax.jit(exp.call).lower(*[jax.ShapeDtypeStruct(a.shape, a.dtype) for a in exp.in_avals]).compile()
+
+
+# ------------------------------------------------------------------- prefetch
+def _hint_path(command: tuple[str, ...]) -> Path | None:
+    folder = _folder()
+    if folder is None:
+        return None
+    h = hashlib.sha256("\0".join(command).encode()).hexdigest()[:24]
+    return folder.parent / "prefetch" / f"{h}.json"
+
+
+def write_prefetch(command: tuple[str, ...]) -> None:
+    """Remember which programs this process ran, for the next run of ``command``.
+
+    ``command``: the words that identify a command line (the console entry's
+    :func:`stiffbayes.cli._prefetch_key`). Kept beside the traces (``prefetch/``); never
+    a failure (an unwritable cache is the cache's one warning, given elsewhere).
+    """
+    import json
+
+    path = _hint_path(command)
+    with _lock:
+        used = list(_used.values())
+    if path is None or not used:
+        return
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        tmp.write_text(json.dumps(used))
+        os.replace(tmp, path)
+    except OSError:
+        pass
+
+
+def prefetch(command: tuple[str, ...]) -> threading.Thread | None:
+    """Prepare, in a thread, the programs the last run of ``command`` ran.
+
+    Started by the console entry before the command's own imports: the thread imports
+    jax, configures the cache, then deserialises each program the hint names (those
+    that still exist: a changed source or version names other files) and compiles it
+    from the persistent cache, while the main thread imports its modules and reads its
+    files. Executables load in C++ without the GIL, so on a multi-core machine this takes
+    them off the command's critical path. A missing or damaged hint prefetches nothing;
+    any failure only means the program is loaded when it is first called, as without it.
+    """
+    import json
+
+    def run():
+        try:
+            path = _hint_path(command)  # before importing jax: most commands without a hint need none
+            if path is None or not path.is_file():
+                return
+            names = [n for n in json.loads(path.read_text()) if isinstance(n, str) and n.endswith(".exported")]
+            from stiffbayes import _cache
+
+            _cache.configure()
+            from stiffbayes.kinematics import _native
+
+            _native.available()  # the kernel's FFI target, which the programs may call
+            folder = _folder()
+            # the largest first: the slowest to load (a design's refinement, a fit's NUTS
+            # driver); the small ones needed early the main thread loads itself if it gets
+            # to them first (a program is never loaded twice: _pending)
+            sizes = {}
+            for fname in names:
+                try:
+                    sizes[fname] = (folder / Path(fname).name).stat().st_size
+                except OSError:
+                    pass
+            for fname in sorted(sizes, key=sizes.get, reverse=True):
+                key = fname[: -len(".exported")].rsplit("-", 1)[-1]
+                with _lock:
+                    if key in _compiled or key in _pending:
+                        continue
+                    busy = _pending[key] = threading.Event()
+                try:
+                    exp = _load(folder / Path(fname).name)
+                    if exp is not None:
+                        _compiled[key] = _compile(exp)
+                        with _lock:
+                            _memory.setdefault(key, exp)
+                except Exception:  # noqa: BLE001 - the caller loads it itself
+                    pass
+                finally:
+                    with _lock:
+                        _pending.pop(key, None)
+                    busy.set()
+        except Exception:  # noqa: BLE001 - a head start only
+            return
+
+    t = threading.Thread(target=run, name="stiffbayes-prefetch", daemon=True)
+    t.start()
+    return t
 
 
 def _content_key(name: str, args) -> str:

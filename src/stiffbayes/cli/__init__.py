@@ -8,6 +8,7 @@ one line to stderr and exit with status 2, never with a traceback.
 from __future__ import annotations
 
 import importlib
+import os
 import sys
 
 import typer
@@ -58,6 +59,60 @@ def main(argv: list[str] | None = None) -> None:
     except KeyboardInterrupt:
         _fail("interrupted", 130)
     sys.exit(rv if isinstance(rv, int) else 0)
+
+
+def run() -> None:
+    """The console script and ``python -m stiffbayes``: :func:`main`, then a quick exit.
+
+    A process that has loaded jax and its executables spends 0.3-0.4 s in the
+    interpreter's final teardown (freeing every module, compiled program and JIT
+    region) after the command is done: a third of a warm ``fit`` or ``design``. The
+    command's work is complete by then (its files closed and renamed into place), so
+    this flushes the standard streams, waits for any non-daemon thread, runs the
+    ``atexit`` handlers as a normal exit would, and ends with ``os._exit``, skipping
+    only the teardown. In-process callers (tests, notebooks) use :func:`main`.
+    """
+    import atexit
+    import os
+    import threading
+
+    from stiffbayes import _traces
+
+    hint = _prefetch_key(sys.argv[1:])
+    _traces.prefetch(hint)
+    try:
+        main()
+        code = 0
+    except SystemExit as exc:
+        code = exc.code
+    if code == 0:
+        _traces.write_prefetch(hint)
+    if code is not None and not isinstance(code, int):  # sys.exit("message"), as the interpreter does
+        print(code, file=sys.stderr)
+        code = 1
+    code = 0 if code is None else code
+    for t in threading.enumerate():
+        if t is not threading.main_thread() and not t.daemon:
+            t.join()
+    atexit._run_exitfuncs()
+    try:
+        sys.stdout.flush()
+        sys.stderr.flush()
+    except (OSError, ValueError):  # a closed pipe: nothing more can be said
+        code = code or 1
+    os._exit(code)
+
+
+#: suffixes of the file arguments left out of a command's prefetch key
+_FILE_SUFFIXES = (".csv", ".parquet", ".pq", ".nc", ".toml", ".json", ".sqlite", ".db", ".txt", ".md", ".html", ".png", ".svg")
+
+
+def _prefetch_key(args: list[str]) -> tuple[str, ...]:
+    """The words of a command line that pick its programs: commands, options and their
+    non-file values (``fit data.csv --method nuts`` -> ``fit --method nuts``), so that the
+    next ``fit`` of another table prefetches the same programs
+    (:func:`stiffbayes._traces.prefetch`)."""
+    return tuple(a for a in args if not (os.sep in a or a.lower().endswith(_FILE_SUFFIXES) or os.path.exists(a)))
 
 
 def _fail(message: str, code: int) -> None:
