@@ -17,7 +17,7 @@ The criteria, their linear model and their batched evaluation are in
 :mod:`stiffbayes.design.criteria` (re-exported here).
 
 :func:`refine` polishes the best few candidates by gradient ascent through the
-differentiable kinematics (optimistix BFGS; q = lo + (hi − lo)·sigmoid(u) keeps every
+kinematics (Adam on central differences; q = lo + (hi − lo)·sigmoid(u) keeps every
 iterate inside the joint limits), re-checks them with ``pose_ok`` and discards any
 refined pose that leaves the envelope. :func:`next_experiment` returns a
 :class:`Proposal`; :func:`offline_design` is the classical batch D-optimal design

@@ -3,7 +3,7 @@ r"""Gradient refinement of the best candidates through the kinematics (:func:`re
 The best (pose, load) pairs of the random candidates are polished by maximising the
 linearised criterion over q in a box around each, reparametrised
 q = lo + (hi − lo) sigmoid(u) so every iterate stays inside the joint limits
-(optimistix BFGS), one traced program per criterion. :func:`_load_refinement` starts
+(Adam on central differences: :func:`_refine_kernel`), one traced program per criterion. :func:`_load_refinement` starts
 loading that program in a thread while a design draws and scores its candidates.
 """
 
@@ -38,14 +38,23 @@ __all__ = ["refine", "refine_candidates"]
 
 
 # ================================================================= refinement
-def _refine_solver():
-    """The optimistix minimiser of :func:`refine` (BFGS with a backtracking line search)."""
-    import optimistix as optx  # here: only tracing the refinement needs it (a warm process loads the program)
-
-    return optx.BFGS(rtol=1e-8, atol=1e-8)
+#: Adam's step in the logit space of the box, its moment rates, and the central-difference step
+_LR, _B1, _B2, _EPS, _FD_STEP = 0.2, 0.9, 0.999, 1e-8, 1e-4
 
 
 def _refine_kernel(kind: str, robot, sensors: tuple, force, offset, ctx: _Context, q0, load_idx, lo, hi, max_steps: int):
+    r"""Each candidate's pose polished by ``max_steps`` Adam steps on −score/|score(q₀)|.
+
+    In u with q = lo + (hi − lo) σ(u); the gradient by central differences,
+    ∂f/∂u_j ≈ (f(u + h e_j) − f(u − h e_j)) / 2h (h = 1e-4: q moves ≤ 1.5e-5 rad, the
+    error ~h² relative), all 2n + 1 evaluations of one step in one vmap; the best
+    iterate is kept. Why not reverse-mode gradients with a quasi-Newton solver
+    (optimistix BFGS, until this version): differentiating the whitened design through
+    the kinematics made a program of ~6 700 operations whose executable took 0.5 s to
+    load from the cache in every ``design``, a quarter of the command; this one is
+    forward evaluations only, loads in ~0.2 s, and reached the same refined scores
+    (A and D on three candidate pools: equal to 4 digits).
+    """
     def score(qc, l):
         h = _whitened_design(robot, sensors, force[l][None], offset[l][None], qc)  # (1, M, n)
         return _eval_h(kind, h, ctx)[0]
@@ -55,14 +64,30 @@ def _refine_kernel(kind: str, robot, sensors: tuple, force, offset, ctx: _Contex
         p0 = jnp.clip((q_start - lo_c) / width, 1e-6, 1 - 1e-6)
         u0 = jnp.log(p0) - jnp.log1p(-p0)
         scale = jnp.abs(score(q_start, l)) + 1e-300
+        n = u0.shape[0]
+        steps = _FD_STEP * jnp.eye(n)
 
-        def objective(u, _):
+        def objective(u):
             return -score(lo_c + width * jax.nn.sigmoid(u), l) / scale
 
-        import optimistix as optx
+        def body(i, c):
+            u, m, v, best_u, best_f = c
+            vals = jax.vmap(objective)(jnp.concatenate([u[None], u[None] + steps, u[None] - steps]))
+            f, g = vals[0], (vals[1:n + 1] - vals[n + 1:]) / (2 * _FD_STEP)
+            better = jnp.isfinite(f) & (f < best_f)
+            best_u, best_f = jnp.where(better, u, best_u), jnp.where(better, f, best_f)
+            g = jnp.where(jnp.isfinite(f) & jnp.all(jnp.isfinite(g)), g, 0.0)
+            m = _B1 * m + (1 - _B1) * g
+            v = _B2 * v + (1 - _B2) * g * g
+            t = (i + 1).astype(u.dtype)
+            u = u - _LR * (m / (1 - _B1 ** t)) / (jnp.sqrt(v / (1 - _B2 ** t)) + _EPS)
+            return u, m, v, best_u, best_f
 
-        sol = optx.minimise(objective, _refine_solver(), u0, max_steps=max_steps, throw=False)
-        return lo_c + width * jax.nn.sigmoid(sol.value)
+        z = jnp.zeros_like(u0)
+        u, _, _, best_u, best_f = jax.lax.fori_loop(0, max_steps, body, (u0, z, z, u0, jnp.inf))
+        f = objective(u)
+        best_u = jnp.where(jnp.isfinite(f) & (f < best_f), u, best_u)
+        return lo_c + width * jax.nn.sigmoid(best_u)
 
     return jax.vmap(one)(q0, load_idx, lo, hi)
 
@@ -83,8 +108,8 @@ def refine_candidates(kind: str, draws, robot, sensors, q0, loads, load_index, e
     Maximises the linearised criterion ``kind`` (``"eig"`` is refined through its
     linearisation ``"D"``) over q in the box [max(lower + margin, q0 − radius),
     min(upper − margin, q0 + radius)], reparametrised q = lo + (hi − lo) sigmoid(u)
-    so that every iterate stays inside the joint limits; optimistix BFGS on
-    −score / |score(q0)|. Every refined pose is re-checked with ``pose_ok``; one that
+    so that every iterate stays inside the joint limits; ``max_steps`` Adam steps on
+    −score / |score(q0)| with central-difference gradients (:func:`_refine_kernel`). Every refined pose is re-checked with ``pose_ok``; one that
     fails the envelope is replaced by its starting pose.
 
     Returns
@@ -102,8 +127,8 @@ def refine_candidates(kind: str, draws, robot, sensors, q0, loads, load_index, e
     hi = np.minimum(np.asarray(robot.upper) - margin, q0 + radius)
     lo, hi = np.minimum(lo, q0), np.maximum(hi, q0)
     hi = np.maximum(hi, lo + 1e-9)
-    li = jnp.asarray(np.asarray(load_index, dtype=np.int32).reshape(-1))
-    q_ref = np.asarray(_refine_program(lin_kind, int(max_steps))(robot, sens, force, offset, ctx, jnp.asarray(q0), li, jnp.asarray(lo), jnp.asarray(hi)))
+    li = np.asarray(load_index, dtype=np.int32).reshape(-1)
+    q_ref = np.asarray(_refine_program(lin_kind, int(max_steps))(robot, sens, force, offset, ctx, q0, li, lo, hi))
     ok = np.all(np.isfinite(q_ref), axis=1)
     q_ref = np.where(ok[:, None], q_ref, q0)
     mask, _ = pose_ok(robot, envelope, q_ref)
@@ -141,8 +166,7 @@ def _load_refinement(criterion, sub, robot, rig, cov, n_refine, target, prob, lo
     ctx = _context(lin_kind, sub, cov, _task_matrix(robot, rig.task) if lin_kind == "task" else None, tsd, load_sd)
     mid = 0.5 * (np.maximum(np.asarray(robot.lower), -np.pi) + np.minimum(np.asarray(robot.upper), np.pi))
     q0 = np.tile(mid, (n_refine, 1))
-    args = (robot, sens, force, offset, ctx, jnp.asarray(q0), jnp.zeros(n_refine, jnp.int32), jnp.asarray(q0 - 0.3),
-            jnp.asarray(q0 + 0.3))
+    args = (robot, sens, force, offset, ctx, q0, np.zeros(n_refine, np.int32), q0 - 0.3, q0 + 0.3)
 
     def run():
         try:
