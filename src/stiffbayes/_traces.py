@@ -237,7 +237,7 @@ def write_prefetch(command: tuple[str, ...]) -> None:
         pass
 
 
-def prefetch(command: tuple[str, ...]) -> threading.Thread | None:
+def prefetch(command: tuple[str, ...], prepare: Callable | None = None) -> threading.Thread | None:
     """Prepare, in a thread, the programs the last run of ``command`` ran.
 
     Started by the console entry before the command's own imports: the thread imports
@@ -247,6 +247,8 @@ def prefetch(command: tuple[str, ...]) -> threading.Thread | None:
     files. Executables load in C++ without the GIL, so on a multi-core machine this takes
     them off the command's critical path. A missing or damaged hint prefetches nothing;
     any failure only means the program is loaded when it is first called, as without it.
+    ``prepare``: called in the thread before the first program is compiled (the console
+    entry registers the compiled kinematics kernel, which the programs may call).
     """
     import json
 
@@ -259,9 +261,8 @@ def prefetch(command: tuple[str, ...]) -> threading.Thread | None:
             from stiffbayes import _cache
 
             _cache.configure()
-            from stiffbayes.kinematics import _native
-
-            _native.available()  # the kernel's FFI target, which the programs may call
+            if prepare is not None:
+                prepare()
             folder = _folder()
             # the largest first: the slowest to load (a design's refinement, a fit's NUTS
             # driver); the small ones needed early the main thread loads itself if it gets

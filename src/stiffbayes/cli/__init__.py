@@ -79,7 +79,7 @@ def run() -> None:
     from stiffbayes import _traces
 
     hint = _prefetch_key(sys.argv[1:])
-    _traces.prefetch(hint)
+    _traces.prefetch(hint, prepare=_register_kernel)
     try:
         main()
         code = 0
@@ -101,6 +101,13 @@ def run() -> None:
     except (OSError, ValueError):  # a closed pipe: nothing more can be said
         code = code or 1
     os._exit(code)
+
+
+def _register_kernel() -> None:
+    """The compiled kinematics kernel's FFI target (the prefetched programs may call it)."""
+    from stiffbayes.kinematics import _native
+
+    _native.available()
 
 
 #: suffixes of the file arguments left out of a command's prefetch key
