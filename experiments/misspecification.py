@@ -129,7 +129,7 @@ def _summary(post, k):
 
 
 def replicate(i: int, effect: str, scale: float = 1.0, sigma_scale: float = 1.0, compare: bool = True,
-              loo_kind: str = "collapsed") -> dict:
+              loo_kind: str = "collapsed", compare_method: str = "laplace", chains: int = 2, draws: int = 500) -> dict:
     from stiffbayes.inference.fits import fit
 
     ds, k = simulate(i, effect, scale, sigma_scale)
@@ -151,9 +151,17 @@ def replicate(i: int, effect: str, scale: float = 1.0, sigma_scale: float = 1.0,
 
         from stiffbayes.inference.compare import TIE_SE, loo
 
-        fits = {"vjm": fit(ds, method="laplace", num_chains=1, num_samples=2000, seed=i, progress=False, importance=True),
-                "matching": fit(ds, method="laplace", model=model, nuisance=nuisance, num_chains=1, num_samples=2000, seed=i,
-                                progress=False, importance=True)}
+        if compare_method == "nuts":  # as `fit --compare --method nuts --chains C --warmup D --samples D` does
+            t1 = time.perf_counter()
+            fits = {"vjm": fit(ds, method="nuts", num_chains=chains, num_samples=draws, num_warmup=draws, seed=i, progress=False),
+                    "matching": fit(ds, method="nuts", model=model, nuisance=nuisance, num_chains=chains, num_samples=draws,
+                                    num_warmup=draws, seed=i, progress=False)}
+            out["compare_wall_s"] = time.perf_counter() - t1
+            out["compare_max_rhat"] = {nm: float(np.nanmax([j.get("r_hat", np.nan) for j in p.to_dict(0.95)["joints"]])) for nm, p in fits.items()}
+        else:
+            fits = {"vjm": fit(ds, method="laplace", num_chains=1, num_samples=2000, seed=i, progress=False, importance=True),
+                    "matching": fit(ds, method="laplace", model=model, nuisance=nuisance, num_chains=1, num_samples=2000, seed=i,
+                                    progress=False, importance=True)}
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             cmp = az.compare({nm: (loo(p.idata) if loo_kind == "collapsed" else p.idata) for nm, p in fits.items()}, ic="loo")
@@ -181,12 +189,13 @@ def replicate(i: int, effect: str, scale: float = 1.0, sigma_scale: float = 1.0,
 class _Task:
     """One replicate of one cell (picklable, for the Dask workers)."""
 
-    def __init__(self, cells, sigma_scale, compare, loo_kind="collapsed"):
+    def __init__(self, cells, sigma_scale, compare, loo_kind="collapsed", compare_method="laplace", chains=2, draws=500):
         self.cells, self.sigma_scale, self.compare, self.loo_kind = cells, sigma_scale, compare, loo_kind
+        self.compare_method, self.chains, self.draws = compare_method, chains, draws
 
     def __call__(self, j: int):
         effect, scale, i = self.cells[j]
-        return replicate(i, effect, scale, self.sigma_scale, self.compare, self.loo_kind)
+        return replicate(i, effect, scale, self.sigma_scale, self.compare, self.loo_kind, self.compare_method, self.chains, self.draws)
 
 
 def binomial_band(n: int, p: float = 0.95, level: float = 0.99) -> tuple[float, float]:
@@ -289,6 +298,10 @@ def main(argv=None) -> int:
     ap.add_argument("--no-compare", action="store_true")
     ap.add_argument("--loo", default="collapsed", choices=["collapsed", "arviz"],
                     help="LOO of the comparison: compare.loo (default, as fit --compare) or az.loo on the raw draws (before)")
+    ap.add_argument("--compare-method", default="laplace", choices=["laplace", "nuts"],
+                    help="the fits of the comparison: importance-resampled Laplace (fast) or NUTS (fit --compare's default method)")
+    ap.add_argument("--compare-chains", type=int, default=2, help="NUTS chains of each compared fit (--compare-method nuts)")
+    ap.add_argument("--compare-draws", type=int, default=500, help="NUTS warmup and draws per chain (--compare-method nuts)")
     ap.add_argument("--rows", action="store_true", help="keep every replicate's record in the JSON (rows)")
     ap.add_argument("--out", default=str(Path(__file__).resolve().parent / "results" / "misspecification.json"))
     _replicates.add_arguments(ap)
@@ -304,10 +317,11 @@ def main(argv=None) -> int:
         cells += [(e, s, i) for e in CURVE_EFFECTS for s in CURVE_SCALES if s != 1.0 for i in range(a.replicates)]
     opts = _replicates.options(a)
     t0 = time.perf_counter()
-    rows = _replicates.map_replicates(_Task(cells, a.sigma_scale, not a.no_compare, a.loo), range(len(cells)), **opts)
+    rows = _replicates.map_replicates(_Task(cells, a.sigma_scale, not a.no_compare, a.loo, a.compare_method, a.compare_chains, a.compare_draws), range(len(cells)), **opts)
     res = aggregate(rows)
     res.update(replicates=a.replicates, n_experiments=N_EXP, sigma_scale=a.sigma_scale, wall_s=time.perf_counter() - t0,
-               how=_replicates.describe(opts), digest=_replicates.digest(rows), compare=not a.no_compare, loo=a.loo)
+               how=_replicates.describe(opts), digest=_replicates.digest(rows), compare=not a.no_compare, loo=a.loo,
+               compare_method=a.compare_method, compare_chains=a.compare_chains, compare_draws=a.compare_draws)
     if a.curve:
         res["curve"] = power_curve(res)
     if a.rows:
