@@ -46,7 +46,7 @@ CONFIG = """
 strategy = "random"
 target = 0.0001
 max_experiments = {n_exp}
-dwell_s = 0.05
+dwell_s = {dwell_s}
 seed = {seed}
 n_candidates = 64
 laplace_draws = 500
@@ -136,7 +136,7 @@ def _spawn(serial: str, url: str, cfg: Path, resume: bool, env: dict) -> _Proc:
 
 
 def run_fleet_kill(base_url: str, *, robots: int = 12, kills: int = 2, n_exp: int = 4, seed: int = 0, workdir: Path,
-                   env: dict | None = None, timeout_s: float = 1500.0) -> dict:
+                   env: dict | None = None, timeout_s: float = 1500.0, dwell_s: float = 0.05) -> dict:
     """Run the study (module docstring) on the fleet database ``base_url``; its figures as a dict.
 
     Raises AssertionError naming the robot and what was lost or duplicated.
@@ -153,7 +153,7 @@ def run_fleet_kill(base_url: str, *, robots: int = 12, kills: int = 2, n_exp: in
     for r in range(robots):
         serial = f"KILL-{r:02d}"
         cfg = workdir / f"{serial}.toml"
-        cfg.write_text(CONFIG.format(n_exp=n_exp, seed=seed * 1000 + r))
+        cfg.write_text(CONFIG.format(n_exp=n_exp, seed=seed * 1000 + r, dwell_s=float(dwell_s)))
         url = f"{base_url}?campaign=kill-{serial}&serial={serial}&site=kill-lab"
         # the kill points: after this many committed readings (+ a random delay), one per kill
         n_read = 3 * n_exp

@@ -284,8 +284,11 @@ def test_campaign_processes_on_three_robots_killed_and_resumed(pg, tmp_path, tmp
     sys.modules.setdefault(spec.name, mod)  # its dataclasses look their module up
     spec.loader.exec_module(sys.modules[spec.name])
     mod = sys.modules[spec.name]
+    # dwell 0.8 s a reading: the campaigns commit for seconds and overlap by ~2-3 s. At the study's 0.05 s a
+    # campaign committed all its readings within ~0.8 s of its first, about the spread of the
+    # three processes' start-ups, so "all committing together" hung on a 0.1 s coincidence
     res = mod.run_fleet_kill(pg.create_database("kill3"), robots=3, kills=1, n_exp=3, seed=7, workdir=tmp_path,
-                             env=cache_env(tmp_path_factory), timeout_s=800)
+                             env=cache_env(tmp_path_factory), timeout_s=800, dwell_s=0.8)
     assert not res["problems"], res["problems"]
     assert res["total_lost"] == res["total_changed"] == res["total_duplicated"] == 0
     assert res["total_kills"] >= 2 and res["total_reported_committed"] >= 3 * 9
