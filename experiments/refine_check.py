@@ -53,6 +53,7 @@ def main(argv=None) -> int:
 
     from stiffbayes.campaign.rig import load_rig
     from stiffbayes.design import criteria as C
+    from stiffbayes.design import refine as R
     from stiffbayes.design.proposals import candidate_poses
     from stiffbayes.design.refine import refine_candidates
     from stiffbayes.inference.draws_file import read_log_k_draws
@@ -63,7 +64,6 @@ def main(argv=None) -> int:
     sub = draws[np.random.default_rng(0).choice(draws.shape[0], 64, replace=False)]
     cov = np.cov(sub.T)
     loads = list(rig.loads)
-    margin = float(rig.envelope.joint_margin) + 1e-9
     rows = []
     for pool in range(args.pools):
         q = candidate_poses(rig.robot, rig.envelope, args.candidates, seed=pool)
@@ -79,12 +79,9 @@ def main(argv=None) -> int:
             t_ours = time.perf_counter() - t
             # refine_candidates puts back the starting pose where the refined one leaves the
             # envelope; compare the optimisers on every candidate: re-run without that filter
-            from stiffbayes.design import refine as R
-
             d, sens, _, q0, force, offset, cc = C._prepare(sub, rig.robot, rig.sensors, q[tc], loads, cov)
             ctx = C._context(kind, d, cc)
-            lo = np.minimum(np.maximum(np.asarray(rig.robot.lower) + margin, q0 - 0.3), q0)
-            hi = np.maximum(np.maximum(np.minimum(np.asarray(rig.robot.upper) - margin, q0 + 0.3), q0), lo + 1e-9)
+            lo, hi = R._refine_box(rig.robot, rig.envelope, q0)
             raw = np.asarray(R._refine_program(kind, 40)(rig.robot, sens, force, offset, ctx, q0, tl.astype(np.int32), lo, hi))
             t = time.perf_counter()
             ref = []

@@ -86,16 +86,22 @@ def _load(path: Path):
         return None
 
 
-def _store(path: Path, exported) -> None:
-    from stiffbayes import _cache
+def _write(path: Path, data: bytes) -> None:
+    """``data`` to ``path`` atomically (:func:`stiffbayes._io.atomic_write_bytes`), its folder
+    created; a failure (unwritable, full) is the cache's one warning, never an error."""
+    from stiffbayes import _cache, _io
+    from stiffbayes.errors import StiffbayesError
 
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        tmp.write_bytes(exported.serialize())
-        os.replace(tmp, path)
-    except OSError as exc:
-        _cache._warn_once(f"the compilation cache could not be written ({exc.strerror or exc}); going on without it")
+        _io.atomic_write_bytes(path, data)
+    except (OSError, StiffbayesError) as exc:
+        reason = (exc.strerror or exc) if isinstance(exc, OSError) else exc
+        _cache._warn_once(f"the compilation cache could not be written ({reason}); going on without it")
+
+
+def _store(path: Path, exported) -> None:
+    _write(path, exported.serialize())
 
 
 def traced(name: str, fn: Callable, *, static=(), custom_calls: tuple[str, ...] = (), prepare: Callable | None = None) -> Callable:
@@ -170,33 +176,34 @@ def _executable(key: str, exp):
     can prepare it before the program is first called; a call that finds its program
     being prepared by that thread waits for it instead of loading it twice.
     """
-    c = _compiled.get(key)
-    if c is not None:
-        return c
+    while key not in _compiled:
+        mine = _claim(key)
+        if mine is None:  # being compiled by another thread: wait, then look again (it may have failed)
+            busy = _pending.get(key)
+            if busy is not None:
+                busy.wait()
+            continue
+        try:
+            _compiled[key] = _compile(exp)
+        finally:
+            _release(key, mine)
+    return _compiled[key]
+
+
+def _claim(key: str) -> threading.Event | None:
+    """The key's event if this thread is now to compile it; None if it is compiled or being compiled."""
     with _lock:
-        c = _compiled.get(key)
-        if c is not None:
-            return c
-        busy = _pending.get(key)
-        if busy is None:
-            busy = _pending[key] = threading.Event()
-            mine = True
-        else:
-            mine = False
-    if not mine:
-        busy.wait()
-        c = _compiled.get(key)
-        if c is not None:
-            return c
-        with _lock:  # the prefetch failed: compile it here
-            busy = _pending.setdefault(key, threading.Event())
-    try:
-        c = _compiled[key] = _compile(exp)
-        return c
-    finally:
-        with _lock:
-            _pending.pop(key, None)
-        busy.set()
+        if key in _compiled or key in _pending:
+            return None
+        busy = _pending[key] = threading.Event()
+        return busy
+
+
+def _release(key: str, busy: threading.Event) -> None:
+    """The compile of ``key`` is over (done or failed): wake whoever waits for it."""
+    with _lock:
+        _pending.pop(key, None)
+    busy.set()
 
 
 def _compile(exp):
@@ -219,22 +226,15 @@ def write_prefetch(command: tuple[str, ...]) -> None:
 
     ``command``: the words that identify a command line (the console entry's
     :func:`stiffbayes.cli._prefetch_key`). Kept beside the traces (``prefetch/``); never
-    a failure (an unwritable cache is the cache's one warning, given elsewhere).
+    a failure (an unwritable cache is the cache's one warning).
     """
     import json
 
     path = _hint_path(command)
     with _lock:
         used = list(_used.values())
-    if path is None or not used:
-        return
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        tmp.write_text(json.dumps(used))
-        os.replace(tmp, path)
-    except OSError:
-        pass
+    if path is not None and used:
+        _write(path, json.dumps(used).encode())
 
 
 def prefetch(command: tuple[str, ...], prepare: Callable | None = None) -> threading.Thread | None:
@@ -275,10 +275,9 @@ def prefetch(command: tuple[str, ...], prepare: Callable | None = None) -> threa
                     pass
             for fname in sorted(sizes, key=sizes.get, reverse=True):
                 key = fname[: -len(".exported")].rsplit("-", 1)[-1]
-                with _lock:
-                    if key in _compiled or key in _pending:
-                        continue
-                    busy = _pending[key] = threading.Event()
+                busy = _claim(key)
+                if busy is None:
+                    continue
                 try:
                     exp = _load(folder / Path(fname).name)
                     if exp is not None:
@@ -288,9 +287,7 @@ def prefetch(command: tuple[str, ...], prepare: Callable | None = None) -> threa
                 except Exception:  # noqa: BLE001 - the caller loads it itself
                     pass
                 finally:
-                    with _lock:
-                        _pending.pop(key, None)
-                    busy.set()
+                    _release(key, busy)
         except Exception:  # noqa: BLE001 - a head start only
             return
 
@@ -343,14 +340,6 @@ def memo(name: str, fn: Callable, *args):
     if value is None:
         value = fn(*args)
         if path is not None:
-            from stiffbayes import _cache
-
-            try:
-                path.parent.mkdir(parents=True, exist_ok=True)
-                tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-                tmp.write_text(json.dumps(value))
-                os.replace(tmp, path)
-            except OSError as exc:
-                _cache._warn_once(f"the compilation cache could not be written ({exc.strerror or exc}); going on without it")
+            _write(path, json.dumps(value).encode())
     _memory[key] = value
     return value

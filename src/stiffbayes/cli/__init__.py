@@ -73,7 +73,6 @@ def run() -> None:
     only the teardown. In-process callers (tests, notebooks) use :func:`main`.
     """
     import atexit
-    import os
     import threading
 
     from stiffbayes import _traces
@@ -85,12 +84,12 @@ def run() -> None:
         code = 0
     except SystemExit as exc:
         code = exc.code
-    if code == 0:
-        _traces.write_prefetch(hint)
     if code is not None and not isinstance(code, int):  # sys.exit("message"), as the interpreter does
         print(code, file=sys.stderr)
         code = 1
     code = 0 if code is None else code
+    if code == 0:
+        _traces.write_prefetch(hint)
     for t in threading.enumerate():
         if t is not threading.main_thread() and not t.daemon:
             t.join()

@@ -3,8 +3,9 @@ r"""Gradient refinement of the best candidates through the kinematics (:func:`re
 The best (pose, load) pairs of the random candidates are polished by maximising the
 linearised criterion over q in a box around each, reparametrised
 q = lo + (hi − lo) sigmoid(u) so every iterate stays inside the joint limits
-(Adam on central differences: :func:`_refine_kernel`), one traced program per criterion. :func:`_load_refinement` starts
-loading that program in a thread while a design draws and scores its candidates.
+(Adam on central differences: :func:`_refine_kernel`), one traced program per
+criterion. :func:`_load_refinement` starts loading that program in a thread while a
+design draws and scores its candidates.
 """
 
 from __future__ import annotations
@@ -108,9 +109,10 @@ def refine_candidates(kind: str, draws, robot, sensors, q0, loads, load_index, e
     Maximises the linearised criterion ``kind`` (``"eig"`` is refined through its
     linearisation ``"D"``) over q in the box [max(lower + margin, q0 − radius),
     min(upper − margin, q0 + radius)], reparametrised q = lo + (hi − lo) sigmoid(u)
-    so that every iterate stays inside the joint limits; ``max_steps`` Adam steps on
-    −score / |score(q0)| with central-difference gradients (:func:`_refine_kernel`). Every refined pose is re-checked with ``pose_ok``; one that
-    fails the envelope is replaced by its starting pose.
+    so that every iterate stays inside the joint limits (:func:`_refine_box`);
+    ``max_steps`` Adam steps on −score / |score(q0)| with central-difference gradients
+    (:func:`_refine_kernel`). Every refined pose is re-checked with ``pose_ok``; one
+    that fails the envelope is replaced by its starting pose.
 
     Returns
     -------
@@ -122,11 +124,7 @@ def refine_candidates(kind: str, draws, robot, sensors, q0, loads, load_index, e
         raise ConfigurationError(f"argument 'criterion': must be one of {', '.join(CRITERIA)}, got {kind!r}")
     d, sens, _, q0, force, offset, c = _prepare(draws, robot, sensors, q0, loads, cov)
     ctx = _context(lin_kind, d, c, _task_matrix(robot, task) if lin_kind == "task" else None, target_sd, load_sd)
-    margin = float(envelope.joint_margin) + 1e-9
-    lo = np.maximum(np.asarray(robot.lower) + margin, q0 - radius)
-    hi = np.minimum(np.asarray(robot.upper) - margin, q0 + radius)
-    lo, hi = np.minimum(lo, q0), np.maximum(hi, q0)
-    hi = np.maximum(hi, lo + 1e-9)
+    lo, hi = _refine_box(robot, envelope, q0, radius)
     li = np.asarray(load_index, dtype=np.int32).reshape(-1)
     q_ref = np.asarray(_refine_program(lin_kind, int(max_steps))(robot, sens, force, offset, ctx, q0, li, lo, hi))
     ok = np.all(np.isfinite(q_ref), axis=1)
@@ -140,6 +138,16 @@ def refine_candidates(kind: str, draws, robot, sensors, q0, loads, load_index, e
 refine = refine_candidates
 
 
+def _refine_box(robot, envelope, q0, radius: float = 0.3) -> tuple[np.ndarray, np.ndarray]:
+    """The box (lo, hi), each (C, n), that the refinement of poses ``q0`` (C, n) searches:
+    [max(lower + margin, q0 − radius), min(upper − margin, q0 + radius)], always holding q0."""
+    margin = float(envelope.joint_margin) + 1e-9
+    lo = np.maximum(np.asarray(robot.lower) + margin, q0 - radius)
+    hi = np.minimum(np.asarray(robot.upper) - margin, q0 + radius)
+    lo, hi = np.minimum(lo, q0), np.maximum(hi, q0)
+    return lo, np.maximum(hi, lo + 1e-9)
+
+
 
 _REFINABLE = ("A", "D", "eig", "worst", "worst_rel", "task")
 _LOADED: set = set()
@@ -148,8 +156,8 @@ _LOADED: set = set()
 def _load_refinement(criterion, sub, robot, rig, cov, n_refine, target, prob, load_sd):
     """Start loading the refinement's program in a thread, while the candidates are drawn and scored.
 
-    The refinement is the largest program of a design (its executable takes ~0.3-0.5 s
-    to load from the compilation cache); run once on placeholder poses of the real
+    The refinement is the largest program of a design (its executable takes ~0.2 s to
+    load from the compilation cache); run once on placeholder poses of the real
     shapes (its result is discarded), it is ready when the real refinement starts. Once
     per process and shape; the thread's failure only means the real call loads it.
     """

@@ -186,14 +186,13 @@ def force_and_offset(robot, load):
         z = jnp.zeros(3)
         return z, z
     if isinstance(load, HangingMass):
-        if not is_traced(load.mass, robot.gravity):  # NumPy: an eager jnp product compiles a program
-            return np.asarray(load.mass) * np.asarray(robot.gravity), load.offset_tool
-        return load.mass * jnp.asarray(robot.gravity), load.offset_tool
-    if isinstance(load, ForcePull):
-        if not is_traced(load.force, load.direction_base):
-            return np.asarray(load.force) * np.asarray(load.direction_base), load.offset_tool
-        return load.force * load.direction_base, load.offset_tool
-    raise ConfigurationError(f"argument 'load': expected HangingMass, ForcePull or None, got {type(load).__name__}")
+        size, direction = load.mass, robot.gravity
+    elif isinstance(load, ForcePull):
+        size, direction = load.force, load.direction_base
+    else:
+        raise ConfigurationError(f"argument 'load': expected HangingMass, ForcePull or None, got {type(load).__name__}")
+    xp = jnp if is_traced(size, direction) else np  # NumPy when concrete: an eager jnp product compiles a program
+    return xp.asarray(size) * xp.asarray(direction), load.offset_tool
 
 
 def wrench_from_pose(tcp_pose, force_base, offset_tool):
