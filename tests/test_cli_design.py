@@ -76,3 +76,32 @@ def test_bad_posterior_file_exits_2(capsys, tmp_path):
     assert code == 2 and str(junk) in err and len(err.strip().splitlines()) == 1
     code, _, err = _run(capsys, "design", tmp_path / "missing.nc", "--rig", RIG_PATH)
     assert code == 2 and "missing.nc" in err
+
+
+def test_design_of_a_posterior_with_fixture_and_load_nuisance_marginalises_them(capsys, tmp_path):
+    """A fit with the fixture and loads terms: the file gives back its δg draws (the
+    posterior's own), and `design` scores with both marginalised, lower than the same
+    log-k draws with an exact fixture and exact loads."""
+    from stiffbayes.inference.draws_file import read_design_draws
+
+    rig = load_rig(RIG_PATH)
+    rng = np.random.default_rng(1)
+    log_k = np.log(np.asarray(rig.robot.nominal_stiffness)) + 0.4 * rng.standard_normal((1, 100, 6))
+    z = rng.standard_normal((1, 100, 3))
+    sd = [0.002, 0.002, 0.002]
+    paths = {}
+    for name, extra, info in (("plain", {}, {}), ("nuis", {"fixture": z}, {"nuisance": ["fixture", "loads"], "fixture_sd": sd})):
+        idata = az.from_dict(posterior={"log_k": log_k, "k": np.exp(log_k), **extra}, dims={"log_k": ["joint"], "k": ["joint"]})
+        paths[name] = tmp_path / f"{name}.nc"
+        Posterior(idata, method="laplace", robot=rig.robot, sensors=rig.sensors, robot_ref="ur5", info=info).to_netcdf(paths[name])
+    draws, fix, nuis = read_design_draws(paths["nuis"])
+    np.testing.assert_allclose(fix, Posterior.from_netcdf(paths["nuis"]).fixture_draws())
+    np.testing.assert_allclose(fix, z.reshape(100, 3) * 0.002)
+    assert nuis == ("fixture", "loads") and read_design_draws(paths["plain"])[1:] == (None, ())
+    score = {}
+    for name, path in paths.items():
+        code, out, err = _run(capsys, "design", path, "--rig", RIG_PATH, "--n-candidates", "64", "--n-draws", "16", "--seed", "3",
+                              "--no-refine", "--json")
+        assert code in (0, None), err
+        score[name] = json.loads(out)["score"]
+    assert 0.0 < score["nuis"] < score["plain"]

@@ -107,3 +107,153 @@ def test_a_campaign_with_the_loads_nuisance_designs_with_it(tmp_path):
             exps = st.experiments()
         scores[nuisance] = float(exps.score.iloc[0])
     assert 0.0 < scores[("loads",)] < scores[()]
+
+
+# ------------------------------------------------- fixture geometry marginalised
+def _moved(sensors, g):
+    """The sensors with their geometry moved by g, by the public constructors (not with_geometry)."""
+    from stiffbayes.mechanics.sensors import PointTracker, WirePotentiometer
+
+    out, i = {}, 0
+    for name, s in sensors.items():
+        if isinstance(s, WirePotentiometer):
+            out[name] = WirePotentiometer(np.asarray(s.anchor_base) + g[i + 3:i + 6], np.asarray(s.offset_tool) + g[i:i + 3], float(s.sigma))
+            i += 6
+        else:
+            out[name] = type(s)(offset_tool=np.asarray(s.offset_tool) + g[i:i + 3], sigma=float(s.sigma))
+            i += 3
+    return out
+
+
+def _fixture_oracle(robot, sensors, q, loads, draws, cov_aug, task_h):
+    """Every criterion (C, L) by the exact augmented update; ∂H̃/∂g by central differences (step 1e-6)."""
+    n = draws.shape[1]
+    p = cov_aug.shape[0] - n
+    h = C.design_matrices(robot, sensors, q, loads)
+    step = 1e-6
+    dh = np.stack([(C.design_matrices(robot, _moved(sensors, step * e), q, loads) - C.design_matrices(robot, _moved(sensors, -step * e), q, loads))
+                   / (2 * step) for e in np.eye(p)], -1)  # (C, L, M, n, p)
+    cov = cov_aug[:n, :n]
+    out = {k: np.zeros(h.shape[:2]) for k in ("A", "D", "worst", "task")}
+    red = np.zeros(h.shape[:2] + (n,))
+    for i, j in np.ndindex(*h.shape[:2]):
+        vals = {k: [] for k in out}
+        for d in draws:
+            x = np.exp(-d)
+            g = np.concatenate([-h[i, j] * x[None, :], np.einsum("mnp,n->mp", dh[i, j], x)], axis=1)
+            m = g.shape[0]
+            post = (cov_aug - cov_aug @ g.T @ np.linalg.solve(np.eye(m) + g @ cov_aug @ g.T, g @ cov_aug))[:n, :n]
+            gt = -task_h * x[None, :]
+            vals["A"].append(np.trace(cov) - np.trace(post))
+            vals["D"].append(0.5 * (np.linalg.slogdet(cov)[1] - np.linalg.slogdet(post)[1]))  # I(y; θ) = ½ log |Σ_θ| / |Σ'_θ|
+            vals["worst"].append(np.max(np.diag(cov)) - np.max(np.diag(post)))
+            vals["task"].append(np.trace(gt @ cov @ gt.T) - np.trace(gt @ post @ gt.T))
+            red[i, j] += (np.diag(cov) - np.diag(post)) / len(draws)
+        for k in out:
+            out[k][i, j] = np.mean(vals[k])
+    return out, red
+
+
+@pytest.fixture(scope="module")
+def fixture_setup():
+    from stiffbayes.mechanics.sensors import PointTracker, WirePotentiometer
+
+    robot = load_robot("ur5")
+    rng = np.random.default_rng(11)
+    sensors = {"t": PointTracker((0.1, 0.0, 0.05), 2e-5), "w": WirePotentiometer((0.6, 0.2, 0.1), (0.0, 0.02, 0.0), 1e-5)}
+    loads = [HangingMass(mass=2.5, offset_tool=np.array([0.3, 0.0, 0.0])), HangingMass(mass=5.0, offset_tool=np.array([0.0, 0.2, 0.0]))]
+    q = rng.uniform(-2.0, 2.0, size=(3, 6))
+    n, p = 6, 9
+    draws = np.log(np.array([8e4, 8e4, 3e4, 1.2e4, 1.2e4, 1.2e4])) + 0.2 * rng.standard_normal((8, n))
+    a = rng.standard_normal((n + p, n + p))
+    scale = np.concatenate([np.full(n, 0.2), np.full(p, 0.002)])  # log k and metres
+    cov_aug = (scale[:, None] * (a @ a.T / (n + p) + 0.3 * np.eye(n + p)) * scale[None, :])
+    return robot, sensors, loads, q, draws, cov_aug
+
+
+def test_fixture_marginalised_equals_the_exact_augmented_update(fixture_setup):
+    """Joint Σ of (θ, δg), correlated: A, D, worst, task and the per-joint reductions
+    against the dense exact update with ∂H̃/∂g by finite differences (rtol 1e-6)."""
+    from stiffbayes.campaign.rig import Task
+    from stiffbayes.mechanics.sensors import PointTracker, design_matrix
+
+    robot, sensors, loads, q, draws, cov_aug = fixture_setup
+    task = Task(q=np.array([0.0, -1.2, 1.5, -1.9, -1.57, 0.0]), wrench=np.array([0.0, 0.0, -50.0, 0.0, 0.0, 0.0]))
+    task_h = np.asarray(design_matrix(robot, PointTracker((0.0, 0.0, 0.0), 1.0), task.q, task.wrench))
+    want, red = _fixture_oracle(robot, sensors, q, loads, draws, cov_aug, task_h)
+    for kind in ("A", "D", "worst", "task"):
+        crit = C.get_criterion(kind, task=task) if kind == "task" else C.CRITERIA[kind]
+        got = crit(draws, robot, sensors, q, loads, cov=cov_aug)
+        np.testing.assert_allclose(got, want[kind], rtol=1e-6, err_msg=kind)
+    got = C.variance_reduction(draws, robot, sensors, q, loads, cov=cov_aug)
+    np.testing.assert_allclose(got, red, rtol=1e-6, atol=1e-9 * np.max(red))
+
+
+def test_an_uncertain_fixture_teaches_less_and_exact_geometry_is_today(fixture_setup):
+    robot, sensors, loads, q, draws, cov_aug = fixture_setup
+    n = draws.shape[1]
+    cov = cov_aug[:n, :n]
+    exact = C.criterion_a(draws, robot, sensors, q, loads, cov=cov)
+    none = np.zeros_like(cov_aug)
+    none[:n, :n] = cov  # δg known exactly: the same as today's criterion
+    for fn in (C.criterion_a, C.criterion_d, C.criterion_worst_rel):
+        np.testing.assert_allclose(fn(draws, robot, sensors, q, loads, cov=none), fn(draws, robot, sensors, q, loads, cov=cov), rtol=1e-10)
+    vague = none.copy()
+    vague[n:, n:] = np.eye(cov_aug.shape[0] - n) * 0.003 ** 2  # independent 3 mm tolerances
+    assert np.all(C.criterion_a(draws, robot, sensors, q, loads, cov=vague) < exact)
+    assert np.all(C.criterion_d(draws, robot, sensors, q, loads, cov=vague) < C.criterion_d(draws, robot, sensors, q, loads, cov=cov))
+
+
+def test_a_joint_covariance_of_the_wrong_size_is_refused(fixture_setup):
+    from stiffbayes.errors import ConfigurationError
+
+    robot, sensors, loads, q, draws, cov_aug = fixture_setup
+    with pytest.raises(ConfigurationError, match=r"argument 'cov': expected a finite \(6, 6\) or \(15, 15\)"):
+        C.criterion_a(draws, robot, sensors, q, loads, cov=cov_aug[:10, :10])
+    with pytest.raises(ConfigurationError, match="criterion 'eig'"):
+        C.criterion_eig(np.tile(draws, (2, 1)), robot, sensors, q, loads, cov=cov_aug)
+    with pytest.raises(ConfigurationError, match="argument 'fixture'"):
+        C.joint_covariance(draws, np.zeros((3, 9)))
+
+
+def test_a_campaign_with_the_fixture_nuisance_designs_with_it(tmp_path):
+    """The campaign marginalises its model's fixture geometry in the design: the first
+    step (prior tolerances, 2 mm offset) scores lower than with an exact fixture, and
+    the later steps use the Laplace state's joint draws of (θ, δg)."""
+    from stiffbayes.campaign import loop as L
+    from stiffbayes.campaign.rig import rig_from_dict
+    from stiffbayes.campaign.store import CampaignStore
+    from stiffbayes.inference.priors import default_prior
+
+    rig = rig_from_dict({
+        "robot": "ur5",
+        "sensors": {"wire": {"type": "wire_potentiometer", "anchor": [0.9, -0.2, 0.3], "offset": [0.0, 0.0, 0.05], "sigma": 1e-5},
+                    "tracker": {"type": "point_tracker", "offset": [0.2, 0.0, 0.1], "sigma": 2e-5}},
+        "loads": {"mass": {"type": "hanging_mass", "mass": 2.5, "offset": [0.45, 0.0, 0.0]},
+                  "pull": {"type": "force_pull", "force": 60.0, "direction": [0.0, 1.0, 0.0], "offset": [0.0, 0.0, 0.05]}},
+        "safety": {"table_z": 0.0, "box_lo": [-1.0, -1.0, 0.0], "box_hi": [1.0, 1.0, 1.1], "sigma_min": 0.05},
+    }, where="test rig")
+    sim = L.simulation_from_dict({"truth_seed": 5, "seed": 5}, rig.robot, "test")
+    scores = {}
+    for nuisance in ((), ("fixture",)):
+        s = L.CampaignSettings(strategy="adaptive", criterion="A", target=1e-4, max_experiments=3, seed=5, n_candidates=128,
+                               laplace_draws=200, final_method="laplace", refine=False, nuisance=nuisance)
+        path = tmp_path / f"c{len(nuisance)}.db"
+        L.run_campaign(L.CampaignConfig(rig=rig, settings=s, simulation=sim, source="test"), path, progress=False)
+        with CampaignStore(path, create=False) as st:
+            exps = st.experiments()
+        assert (exps.status == "measured").sum() == 3
+        scores[nuisance] = exps.score.to_numpy(dtype=float)
+    assert 0.0 < scores[("fixture",)][0] < scores[()][0]
+    assert np.all(np.isfinite(scores[("fixture",)]))
+    # the Laplace state's fixture draws: (S, 9) = wire offset + anchor, tracker offset, aligned with log k
+    s = L.CampaignSettings(strategy="adaptive", laplace_draws=200, nuisance=("fixture",), seed=5)
+    fitter = L._Fitter(rig, default_prior(rig.robot), s)
+    prior_fix = fitter.fixture(0)
+    assert prior_fix.shape == (200, 9) and 0.0015 < np.std(prior_fix[:, 0]) < 0.0025  # 2 mm offset tolerance
+    with CampaignStore(tmp_path / "c1.db", create=False) as st:
+        frame, _ = st.readings_table()
+    draws, _ = fitter.update(frame, 3)
+    post = fitter.fixture(3)
+    assert post.shape == (200, 9) and np.all(np.isfinite(post))
+    assert np.allclose(post, fitter.state.posterior().fixture_draws())

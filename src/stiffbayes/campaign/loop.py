@@ -174,7 +174,8 @@ class _Proposer:
                           f"thesis protocol (seed 000 §5.2), zone {t.zone_name[i] or 'outside'}, load {rig.load_names[li]!r}")
                          for i in range(len(t.q))]
 
-    def propose(self, step: int, draws: np.ndarray, slot: int, excluded: set) -> PlannedExperiment | None:
+    def propose(self, step: int, draws: np.ndarray, slot: int, excluded: set, fixture=None) -> PlannedExperiment | None:
+        """The next experiment; ``fixture`` (S, p): the fit's fixture-geometry draws, marginalised by the design."""
         from stiffbayes.design.proposals import next_experiment
 
         s, rig = self.s, self.rig
@@ -206,7 +207,8 @@ class _Proposer:
 
         prop = next_experiment(draws, rig, criterion=s.criterion, n_draws=s.n_draws, seed=s.seed * 100003 + step,
                                refine=s.refine and not excluded and not plan, candidates=pool, target=s.target, prob=s.prob, plan=plan,
-                               load_sd=LOAD_FACTOR_SD if "loads" in s.nuisance and s.criterion != "eig" else 0.0)
+                               load_sd=LOAD_FACTOR_SD if "loads" in s.nuisance and s.criterion != "eig" else 0.0,
+                               fixture=fixture if s.criterion != "eig" and not plan else None)
         tag = {"adaptive": s.criterion, "plan": "plan"}.get(s.strategy, f"oracle-{s.criterion}")
         near = int(np.argmin(np.sum((self.pool - prop.q) ** 2, axis=1)))  # the candidate it came from (or was refined from)
         return PlannedExperiment(np.asarray(prop.q), int(prop.load_index), tag, float(prop.score), prop.why, pool_index=near)
@@ -259,6 +261,23 @@ class _Fitter:
         else:
             self.state = laplace_update(self.state, ds, seed=seed)
         return self.state.log_k_draws(), np.asarray(self.state.design.identified)
+
+    def fixture(self, step: int) -> np.ndarray | None:
+        """Draws (S, p) of the fixture geometry δg (a model with the ``fixture`` term), else None.
+
+        Of the current Laplace state; before the first experiment, of the prior
+        N(0, tolerance²) (:func:`stiffbayes.inference.models.fixture_sd`), aligned with :meth:`prior_draws`.
+        """
+        if "fixture" not in self.s.nuisance:
+            return None
+        if self.state is None:
+            from stiffbayes.inference.models import fixture_sd
+
+            sd = fixture_sd(dict(self.rig.sensors))
+            rng = np.random.default_rng(np.random.SeedSequence([self.s.seed, step, 0xF1C]))
+            return rng.standard_normal((self.s.laplace_draws, sd.size)) * sd[None, :]
+        z, extra = self.state.draws.get("fixture"), self.state.design.extra or {}
+        return None if z is None or "fixture_sd" not in extra else np.asarray(z) * np.asarray(extra["fixture_sd"])[None, :]
 
     def checks(self) -> dict | None:
         """The model checks (:mod:`stiffbayes.inference.checks`) of the current Laplace state."""
@@ -412,7 +431,7 @@ class _Session:
                 if redo:
                     plan = redo.pop(0)
                 else:
-                    plan = proposer.propose(n_done, draws, next_slot, excluded)
+                    plan = proposer.propose(n_done, draws, next_slot, excluded, fixture=fitter.fixture(n_done))
                     if plan is None:
                         reason = "plan_exhausted"
                         final = fitter.final(store.readings_table()[0], s.final_method)
@@ -611,7 +630,7 @@ def dry_run(config_or_rig, *, n: int | None = None, strategy: str | None = None,
     speed, acc = float(rig.envelope.speed_cap), float(rig.envelope.acc_cap)
     out(f"dry run: {s.strategy} campaign on rig {rig.name!r} ({rig.robot.name}); home q = {np.round(home, 4).tolist()} rad; nothing moves")
     for i in range(count):
-        plan = proposer.propose(i, fitter.prior_draws(i), i, set())
+        plan = proposer.propose(i, fitter.prior_draws(i), i, set(), fixture=fitter.fixture(i))
         if plan is None:
             break
         plans.append(plan)

@@ -4,7 +4,9 @@
 [--seed S] [--n-draws S] [--no-refine] [--json]`` reads a posterior (netCDF written by
 :meth:`stiffbayes.inference.posterior.Posterior.to_netcdf`) and a rig (:func:`stiffbayes.campaign.rig.load_rig`),
 and prints the next experiment :func:`stiffbayes.design.proposals.next_experiment` proposes: the
-pose (rad and deg), the load, the score and why. Bad input ends in one line on stderr
+pose (rad and deg), the load, the score and why. A posterior whose fit had the nuisance
+terms ``loads`` or ``fixture`` is designed with them marginalised (the linearised
+criteria; :mod:`stiffbayes.design.criteria`). Bad input ends in one line on stderr
 and exit status 2.
 """
 
@@ -46,7 +48,8 @@ def design_command(
     """Propose the next experiment (pose and load) from a posterior and a rig."""
     from stiffbayes.campaign.rig import load_rig
     from stiffbayes.design.proposals import next_experiment
-    from stiffbayes.inference.draws_file import read_log_k_draws
+    from stiffbayes.inference.draws_file import read_design_draws
+    from stiffbayes.inference.models import LOAD_FACTOR_SD
 
     if criterion not in CRITERION_CHOICES:
         raise ConfigurationError(f"option --criterion: must be one of {', '.join(CRITERION_CHOICES)}, got {criterion!r}")
@@ -55,13 +58,15 @@ def design_command(
     if seed < 0:
         raise ConfigurationError(f"option --seed: must be >= 0, got {seed}")
     the_rig = load_rig(rig)
-    draws = read_log_k_draws(Path(posterior))  # without ArviZ: the design needs only the draws
+    draws, fixture, nuisance = read_design_draws(Path(posterior))  # without ArviZ: the design needs only the draws
     n = the_rig.robot.n_joints
     if draws.shape[1] != n:
         raise ConfigurationError(f"{posterior}: the posterior has {draws.shape[1]} joints but the rig's robot {the_rig.robot.name!r} has {n}")
     if draws.shape[0] < 2:
         raise ConfigurationError(f"{posterior}: the posterior has {draws.shape[0]} draw(s); the design needs at least 2")
-    prop = next_experiment(draws, the_rig, criterion=criterion, n_candidates=n_candidates, n_draws=n_draws, seed=seed, refine=refine)
+    linear = criterion != "eig"  # the fit's nuisance terms are marginalised by the linearised criteria
+    prop = next_experiment(draws, the_rig, criterion=criterion, n_candidates=n_candidates, n_draws=n_draws, seed=seed, refine=refine,
+                           load_sd=LOAD_FACTOR_SD if linear and "loads" in nuisance else 0.0, fixture=fixture if linear else None)
     if as_json:
         out = prop.to_dict()
         out.update({"posterior": str(posterior), "rig": str(rig), "load_label": prop.load.label, "seed": seed})

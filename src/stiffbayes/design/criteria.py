@@ -55,6 +55,16 @@ the updated covariance gives the same formulas with
 of y and θ with ε integrated out: ½ log det S_s − ½ log(1 + s_L² |μ̃_s|²).
 ``load_sd`` = s_L (default 0: the nominal loads are exact, today's criteria).
 
+Fixture geometry marginalised (issue 12): the hand-measured sensor geometry δg (tool
+offsets, wire anchors, dial axes; p parameters, :func:`stiffbayes.mechanics.sensors.geometry_size`)
+is shared by every experiment, so the posterior correlates it with θ. Given the joint
+covariance Σ_φ of φ = (θ, δg) as ``cov`` ((n + p)², :func:`joint_covariance` of a fit
+with the ``fixture`` term), the new reading is linearised in φ,
+G_s = [−H̃ D_s, ∂(H̃ x_s)/∂g], and every criterion is taken on the θ block of the
+updated joint covariance (D: the mutual information of y and θ with δg integrated
+out); :func:`_eval_h`'s packed algebra becomes a dense M × (n + p) one
+(:func:`_eval_aug`), ∂H̃/∂g by forward-mode differentiation of the kinematics.
+
 All linearised criteria reduce to traces and log-determinants of M×M matrices
 G̃ Q_s G̃ᵀ = H̃ (D_s Q D_s) H̃ᵀ, so H̃ = R^{-1/2} H is computed once per candidate
 (the Jacobians do not depend on the draws; draws only scale its columns) and the
@@ -75,12 +85,13 @@ import numpy as np
 from stiffbayes._buckets import bucket, pad_rows
 from stiffbayes._traces import traced
 from stiffbayes._validate import device_array, is_traced
+from stiffbayes.design import _algebra
 from stiffbayes.kinematics._native import TARGET as _NATIVE_TARGET
 from stiffbayes.kinematics._native import available as _native_available
 from stiffbayes.errors import ConfigurationError
 from stiffbayes.kinematics.chain import fk, jacobian_base
 from stiffbayes.mechanics.loads import force_and_offset
-from stiffbayes.mechanics.sensors import Sensor, sensor_jacobian
+from stiffbayes.mechanics.sensors import Sensor, geometry_size, sensor_jacobian, with_geometry
 
 __all__ = [
     "CRITERIA",
@@ -88,6 +99,7 @@ __all__ = [
     "EIG_INNER",
     "design_matrices",
     "posterior_covariance",
+    "joint_covariance",
     "criterion_a",
     "criterion_d",
     "criterion_worst",
@@ -176,8 +188,13 @@ def _candidates(q, n: int) -> np.ndarray:
     return a
 
 
-def posterior_covariance(draws, cov=None) -> np.ndarray:
-    """Σ of θ = log k: ``cov`` if given (n, n), else the sample covariance of the draws."""
+def posterior_covariance(draws, cov=None, n_fixture: int = 0) -> np.ndarray:
+    """Σ of θ = log k: ``cov`` if given, else the sample covariance of the draws.
+
+    ``cov`` may be (n, n), or (n + p, n + p) with ``n_fixture`` = p > 0: the joint Σ of
+    (θ, δg), δg the fixture geometry (:func:`joint_covariance`), which the criteria
+    then marginalise.
+    """
     d = np.asarray(draws, dtype=np.float64)
     n = d.shape[1]
     if cov is None:
@@ -186,12 +203,32 @@ def posterior_covariance(draws, cov=None) -> np.ndarray:
         c = np.cov(d, rowvar=False).reshape(n, n)
     else:
         c = np.asarray(cov, dtype=np.float64)
-        if c.shape != (n, n) or not np.all(np.isfinite(c)):
-            raise ConfigurationError(f"argument 'cov': expected a finite ({n}, {n}) covariance, got shape {c.shape}")
+        sizes = {(n, n)} | ({(n + n_fixture, n + n_fixture)} if n_fixture else set())
+        if c.shape not in sizes or not np.all(np.isfinite(c)):
+            want = " or ".join(str(z) for z in sorted(sizes))
+            raise ConfigurationError(f"argument 'cov': expected a finite {want} covariance, got shape {c.shape}")
     c = 0.5 * (c + c.T)
     if np.min(np.linalg.eigvalsh(c)) < -1e-12 * max(1.0, float(np.max(np.abs(np.diag(c))))):
         raise ConfigurationError("argument 'cov': not positive semi-definite")
     return c
+
+
+def joint_covariance(draws, fixture) -> np.ndarray:
+    r"""Joint covariance (n + p, n + p) of θ = log k (S, n) and the fixture geometry δg (S, p).
+
+    The rows of ``draws`` and ``fixture`` are the same posterior draws (a fit with the
+    ``fixture`` nuisance term: :func:`stiffbayes.inference.posterior.Posterior.fixture_draws`).
+    Passed as ``cov`` to a criterion, the geometry is marginalised: the criterion is
+    taken on the stiffness block of the updated joint covariance.
+    """
+    d = np.asarray(draws, dtype=np.float64)
+    try:
+        f = np.asarray(fixture, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ConfigurationError("argument 'fixture': not a numeric (S, p) array of fixture draws") from None
+    if f.ndim != 2 or d.ndim != 2 or f.shape[0] != d.shape[0] or d.shape[0] < 2 or not np.all(np.isfinite(f)):
+        raise ConfigurationError(f"argument 'fixture': expected finite ({d.shape[0]}, p) draws aligned with the log-k draws, got {f.shape}")
+    return np.cov(np.hstack([d, f]), rowvar=False).reshape(d.shape[1] + f.shape[1], -1)
 
 
 # ============================================================== linear model
@@ -230,78 +267,9 @@ def design_matrices(robot, sensors, q, loads, *, whiten: bool = True):
 _whitened_design_jit = traced("whitened-design", _whitened_design, custom_calls=(_NATIVE_TARGET,), prepare=_native_available)
 
 
-# ======================================================= small dense algebra
-def _pairs(m: int) -> list[tuple[int, int]]:
-    """Index pairs (a, b), a <= b, of the packed upper triangle of an m×m matrix."""
-    return [(a, b) for a in range(m) for b in range(a, m)]
-
-
-def _pack(mats) -> np.ndarray:
-    """Symmetric (..., n, n) -> packed upper triangles (K, ...), K = n(n+1)/2."""
-    n = mats.shape[-1]
-    iu, ju = np.triu_indices(n)
-    return np.moveaxis(np.asarray(mats)[..., iu, ju], -1, 0)
-
-
-def _packed_quadratic(h, v):
-    r"""Quadratic forms h_a Q_s h_bᵀ for every row pair (a ≤ b), shape (P, S, X).
-
-    ``h`` (X, M, n); ``v`` (K, S) the packed upper triangles of S symmetric n×n
-    matrices Q_s. With f_{ab,ij} = h_ai h_bj + h_aj h_bi (i < j), h_ai h_bi (i = j),
-    h_a Q h_bᵀ = Σ_{i≤j} f_{ab,ij} Q_ij: one matrix product (P·X, K) @ (K, S)
-    for all candidates and draws at once.
-    """
-    m, n = h.shape[-2], h.shape[-1]
-    iu, ju = np.triu_indices(n)
-    off = jnp.asarray((iu != ju).astype(np.float64))
-    hi, hj = h[..., iu], h[..., ju]  # (X, M, K)
-    feats = jnp.stack([hi[:, a] * hj[:, b] + off * hi[:, b] * hj[:, a] for a, b in _pairs(m)], 0)  # (P, X, K)
-    return jnp.einsum("pxk,ks->psx", feats, v)
-
-
-def _packed_inverse_logdet(entries: dict, m: int):
-    """Inverse (packed dict) and log-determinant of SPD matrices given by their entries.
-
-    ``entries[(a, b)]`` (a <= b) are arrays of one batch shape. A trace-time unrolled
-    Cholesky S = L Lᵀ, then S⁻¹ = L⁻ᵀ L⁻¹: elementwise over the batch, far faster
-    than per-matrix LAPACK calls for millions of small (M×M) systems.
-    """
-    el = {}
-    for j in range(m):
-        acc = entries[(j, j)]
-        for k in range(j):
-            acc = acc - el[(j, k)] ** 2
-        d = jnp.sqrt(acc)
-        el[(j, j)] = d
-        for i in range(j + 1, m):
-            acc = entries[(j, i)]
-            for k in range(j):
-                acc = acc - el[(i, k)] * el[(j, k)]
-            el[(i, j)] = acc / d
-    logdet = 2.0 * sum(jnp.log(el[(i, i)]) for i in range(m))
-    li = {}
-    for i in range(m):
-        li[(i, i)] = 1.0 / el[(i, i)]
-        for j in range(i):
-            acc = el[(i, j)] * li[(j, j)]
-            for k in range(j + 1, i):
-                acc = acc + el[(i, k)] * li[(k, j)]
-            li[(i, j)] = -acc / el[(i, i)]
-    inv = {}
-    for a, b in _pairs(m):
-        acc = li[(b, a)] * li[(b, b)]
-        for k in range(b + 1, m):
-            acc = acc + li[(k, a)] * li[(k, b)]
-        inv[(a, b)] = acc
-    return inv, logdet
-
-
-def _spd_inverse_logdet(s):
-    """Inverse and log-determinant of SPD matrices (..., M, M) (dense in, dense out)."""
-    m = s.shape[-1]
-    inv, logdet = _packed_inverse_logdet({(a, b): s[..., a, b] for a, b in _pairs(m)}, m)
-    rows = [jnp.stack([inv[(min(a, b), max(a, b))] for b in range(m)], -1) for a in range(m)]
-    return jnp.stack(rows, -2), logdet
+# small dense algebra (stiffbayes.design._algebra)
+_pairs, _pack, _packed_quadratic = _algebra.pairs, _algebra.pack, _algebra.packed_quadratic
+_packed_inverse_logdet, _spd_inverse_logdet = _algebra.packed_inverse_logdet, _algebra.spd_inverse_logdet
 
 
 # ========================================================== scoring kernels
@@ -320,13 +288,20 @@ class _Context(eqx.Module):
     w: jnp.ndarray
     t2: jnp.ndarray  # (n,) target variances s_j² of criterion "worst_rel"
     load_var: jnp.ndarray  # () s_L², variance of the new experiment's load factor (0: nominal loads exact)
+    cov_aug: jnp.ndarray  # (n + p, n + p) joint Σ of (θ, δg), p fixture parameters (p = 0: no fixture term)
+    cond: jnp.ndarray  # (p, p) Σ_{g|θ} = Σ_gg − Σ_gθ Σ_θθ⁻¹ Σ_θg (criterion D)
+    task_h: jnp.ndarray  # (3, n) H_t of criterion "task" (zeros otherwise)
 
 
 def _context(kind: str, draws: np.ndarray, cov: np.ndarray, task_h=None, target_sd=None, load_sd: float = 0.0) -> _Context:
+    """The criterion's context; ``cov`` is Σ of θ (n, n) or the joint Σ of (θ, δg) (n + p, n + p)."""
+    n = draws.shape[1]
+    cov_aug = np.asarray(cov, dtype=np.float64)
+    cov = cov_aug[:n, :n]
     x = np.exp(-draws)
     sig_s = x[:, :, None] * cov[None] * x[:, None, :]
+    ht = np.zeros((3, n)) if task_h is None else np.asarray(task_h, dtype=np.float64)
     if kind == "task":
-        ht = np.asarray(task_h)
         q_s = sig_s @ (ht.T @ ht)[None] @ sig_s
     else:
         q_s = x[:, :, None] * (cov @ cov)[None] * x[:, None, :]
@@ -337,8 +312,19 @@ def _context(kind: str, draws: np.ndarray, cov: np.ndarray, task_h=None, target_
     ls = float(load_sd)
     if not (np.isfinite(ls) and ls >= 0.0):
         raise ConfigurationError(f"argument 'load_sd': must be a number >= 0 (sd of the load factor), got {load_sd!r}")
+    cgt = cov_aug[n:, :n]
+    cond = cov_aug[n:, n:] - cgt @ np.linalg.pinv(cov) @ cgt.T
+    cond = 0.5 * (cond + cond.T)
+    w_, v_ = np.linalg.eigh(cond) if cond.size else (np.zeros(0), np.zeros((0, 0)))
+    cond = (v_ * np.maximum(w_, 0.0)) @ v_.T  # PSD (round-off of a nearly degenerate Σ)
     return _Context(x=device_array(x), cov=device_array(cov), v_sig=device_array(_pack(sig_s)), v_q=device_array(_pack(q_s)),
-                    w=device_array(w), t2=device_array(t2), load_var=device_array(ls * ls))
+                    w=device_array(w), t2=device_array(t2), load_var=device_array(ls * ls), cov_aug=device_array(cov_aug),
+                    cond=device_array(cond), task_h=device_array(ht))
+
+
+def _n_fixture(ctx: _Context) -> int:
+    """p, the fixture parameters marginalised (static: a shape)."""
+    return ctx.cov_aug.shape[0] - ctx.cov.shape[0]
 
 
 def _eval_h(kind: str, h, ctx: _Context):
@@ -362,6 +348,11 @@ def _eval_h(kind: str, h, ctx: _Context):
     # worst / reduction: d_sj = diag(Σ G̃ᵀ S⁻¹ G̃ Σ)_j with B = G̃ Σ (up to sign)
     bm = jnp.einsum("xai,isj->asjx", h, ctx.w)  # (M, S, n, X)
     d = sum((1.0 if a == b else 2.0) * inv[(a, b)][:, None, :] * bm[a] * bm[b] for a, b in pairs)  # (S, n, X)
+    return _from_reduction(kind, d, ctx)
+
+
+def _from_reduction(kind: str, d, ctx: _Context):
+    """Criteria "reduction", "worst" and "worst_rel" from d (S, n, X), the draws' variance reductions."""
     if kind == "reduction":
         return jnp.mean(d, axis=0)
     var = jnp.diagonal(ctx.cov)
@@ -375,6 +366,67 @@ def _eval_h(kind: str, h, ctx: _Context):
     return jnp.mean(per, axis=0)
 
 
+def _eval_aug(kind: str, h, dh, ctx: _Context):
+    r"""Criterion of H̃ (X, M, n) with the fixture geometry marginalised: (X,), or (n, X) for "reduction".
+
+    ``dh`` (X, M, n, p) = ∂H̃/∂g. The linearised readings of the augmented parameters
+    φ = (θ, δg) at draw s are G_s = [−H̃ D_s, Σ_j ∂H̃_{·j}/∂g x_sj] (M × (n + p)); with
+    Σ_φ the joint posterior covariance, S_s = I + G_s Σ_φ G_sᵀ (+ s_L² μ̃ μ̃ᵀ) and the
+    updated covariance of θ is the θθ block of Σ_φ − Σ_φ G_sᵀ S_s⁻¹ G_s Σ_φ, so with
+    B_s = G_s Σ_φ[:, θ] (M × n):
+
+    - A: tr(S_s⁻¹ B_s B_sᵀ); task: tr(S_s⁻¹ B_s D_s H_tᵀ H_t D_s B_sᵀ);
+    - reduction / worst / worst_rel: d_sj = (B_sᵀ S_s⁻¹ B_s)_jj;
+    - D: I(y; θ) = ½ log det S_s − ½ log det(I + F_s Σ_{g|θ} F_sᵀ + s_L² μ̃ μ̃ᵀ), F_s the
+      last p columns of G_s (the readings' entropy given θ keeps the geometry's).
+
+    Dense per (candidate, draw): the packed form of :func:`_eval_h` would need
+    n(1 + p) packed columns; these matrices are small (M ≤ ~9, n + p ≤ ~24).
+    """
+    n = h.shape[-1]
+    x = ctx.x  # (S, n)
+    g = jnp.concatenate([-h[:, None] * x[None, :, None, :], jnp.einsum("xmnp,sn->xsmp", dh, x)], axis=-1)  # (X, S, M, n+p)
+    mu = jnp.einsum("xmn,sn->xsm", h, x)
+    eye = jnp.eye(h.shape[-2])
+    lm = ctx.load_var * mu[..., :, None] * mu[..., None, :]
+    inv, logdet = _spd_inverse_logdet(eye + jnp.einsum("xsai,ij,xsbj->xsab", g, ctx.cov_aug, g) + lm)
+    if kind == "D":
+        f = g[..., n:]
+        _, logdet_g = _spd_inverse_logdet(eye + jnp.einsum("xsai,ij,xsbj->xsab", f, ctx.cond, f) + lm)
+        return 0.5 * jnp.mean(logdet - logdet_g, axis=1)
+    bm = jnp.einsum("xsai,ij->xsaj", g, ctx.cov_aug[:, :n])  # (X, S, M, n)
+    if kind in ("A", "task"):
+        if kind == "task":
+            bm = jnp.einsum("xsaj,sj,tj->xsat", bm, x, ctx.task_h)
+        return jnp.mean(jnp.einsum("xsab,xsat,xsbt->xs", inv, bm, bm), axis=1)
+    return _from_reduction(kind, jnp.einsum("xsab,xsaj,xsbj->sjx", inv, bm, bm), ctx)
+
+
+def _moved(sensors: tuple, g) -> tuple:
+    """The sensors with their geometry moved by g (concatenated per sensor, :func:`geometry_size`)."""
+    out, i = [], 0
+    for s in sensors:
+        k = geometry_size(s)
+        out.append(with_geometry(s, g[i:i + k]))
+        i += k
+    return tuple(out)
+
+
+def _scores_at(kind: str, robot, sensors: tuple, force, offset, q, ctx: _Context):
+    """Criterion of every (pose, load): q (B, n) -> (B, L), or (B, L, n) for "reduction"."""
+    p = _n_fixture(ctx)
+    h = _whitened_design(robot, sensors, force, offset, q)  # (B, L, M, n)
+    b, l, m, n = h.shape
+    if p:
+        dh = jax.jacfwd(lambda g: _whitened_design(robot, _moved(sensors, g), force, offset, q))(jnp.zeros(p))
+        out = _eval_aug(kind, h.reshape(b * l, m, n), dh.reshape(b * l, m, n, p), ctx)
+    else:
+        out = _eval_h(kind, h.reshape(b * l, m, n), ctx)
+    if kind == "reduction":
+        return jnp.transpose(out.reshape(n, b, l), (1, 2, 0))  # (B, L, n)
+    return out.reshape(b, l)
+
+
 def _blocked(fn, q, batch_size: int):
     """Apply ``fn`` to blocks of ``batch_size`` candidates (``lax.map``), concatenated."""
     c = q.shape[0]
@@ -386,20 +438,11 @@ def _blocked(fn, q, batch_size: int):
     return jax.tree_util.tree_map(lambda o: o.reshape((nb * b,) + o.shape[2:])[:c], out)
 
 
-def _candidate_block(kind: str, robot, sensors, force, offset, ctx, qb):
-    h = _whitened_design(robot, sensors, force, offset, qb)  # (B, L, M, n)
-    b, l, m, n = h.shape
-    out = _eval_h(kind, h.reshape(b * l, m, n), ctx)
-    if kind == "reduction":
-        return jnp.transpose(out.reshape(n, b, l), (1, 2, 0))  # (B, L, n)
-    return out.reshape(b, l)
-
-
 @functools.lru_cache(maxsize=None)
 def _linear_program(kind: str, batch_size: int):
     """The linearised scores of one criterion, traced once per machine and version (stiffbayes._traces)."""
     def run(robot, sensors, force, offset, q, ctx):
-        return _blocked(lambda qb: _candidate_block(kind, robot, sensors, force, offset, ctx, qb), q, batch_size)
+        return _blocked(lambda qb: _scores_at(kind, robot, sensors, force, offset, qb, ctx), q, batch_size)
 
     return traced(f"scores-{kind}", run, static=(kind, batch_size), custom_calls=(_NATIVE_TARGET,), prepare=_native_available)
 
@@ -434,7 +477,7 @@ def _prepare(draws, robot, sensors, q, loads, cov):
     sens, names = _sensor_tuple(sensors)
     qa = _candidates(q, n)
     force, offset = _load_arrays(robot, loads)
-    c = posterior_covariance(d, cov)
+    c = posterior_covariance(d, cov, sum(geometry_size(s) for s in sens))
     return d, sens, names, qa, force, offset, c
 
 
@@ -457,7 +500,8 @@ def criterion_a(draws, robot, sensors, q, loads, *, cov=None, batch_size: int = 
               (I + \tilde G_s \Sigma \tilde G_s^T)^{-1} \tilde G_s \Sigma\big)
 
     (Woodbury form of Σ' = (Σ⁻¹ + Gᵀ R⁻¹ G)⁻¹; G_s = −H diag(exp(−θ_s)), H of
-    seed 000 eq. 97). ``cov``: Σ (default: covariance of ``draws``). ``load_sd``: sd of the
+    seed 000 eq. 97). ``cov``: Σ (default: covariance of ``draws``), or the joint Σ of (θ, δg)
+    to marginalise the fixture geometry (module docstring). ``load_sd``: sd of the
     new experiment's load factor, marginalised (module docstring; 0 = nominal loads exact).
     """
     return _linear("A", draws, robot, sensors, q, loads, cov, batch_size, load_sd=load_sd)
@@ -552,11 +596,14 @@ def criterion_eig(draws, robot, sensors, q, loads, *, n_outer: int = EIG_OUTER, 
     ε ~ N(0, R); the same random numbers for every candidate (common random numbers,
     so differences between candidates are less noisy). Biased upwards by O(1/M). With
     ``return_se`` also returns the Monte-Carlo standard error (C, L). ``cov`` is
-    accepted for the common signature and ignored.
+    accepted for the common signature and ignored (a joint (θ, δg) one is refused).
     """
     n = robot.n_joints
     d = _draws(draws, n)
     sens, _ = _sensor_tuple(sensors)
+    if cov is not None and np.shape(cov) != (n, n):
+        raise ConfigurationError("argument 'cov': criterion 'eig' (nested Monte Carlo) does not marginalise the fixture geometry; "
+                                 "use A, D, worst, worst_rel or task")
     qa = _candidates(q, n)
     n_cand = qa.shape[0]
     force, offset = _load_arrays(robot, loads)

@@ -39,10 +39,8 @@ from stiffbayes.design.criteria import (  # noqa: F401  (re-exported through __a
     EIG_INNER,
     EIG_OUTER,
     _candidates,
-    _Context,
     _context,
     _draws,
-    _eval_h,
     _linear,
     _load_arrays,
     _sensor_tuple,
@@ -58,9 +56,11 @@ from stiffbayes.design.criteria import (  # noqa: F401  (re-exported through __a
     get_criterion,
     linear_gaussian_eig,
     nested_mc_eig,
+    joint_covariance,
     posterior_covariance,
     variance_reduction,
 )
+from stiffbayes.mechanics.sensors import geometry_size
 from stiffbayes.errors import ConfigurationError, SafetyError
 from stiffbayes.hardware.safety import describe_reasons, pose_ok
 from stiffbayes.design.refine import _REFINABLE, _load_refinement, refine, refine_candidates
@@ -302,6 +302,7 @@ def next_experiment(
     prob: float = 0.95,
     plan: bool = False,
     load_sd: float = 0.0,
+    fixture=None,
 ) -> Proposal:
     """Propose the next (pose, load) for a rig given the current posterior.
 
@@ -327,6 +328,11 @@ def next_experiment(
     load_sd : sd of each experiment's load factor (1 + ε), marginalised in the linearised
         criteria (:mod:`stiffbayes.design.criteria`; the campaign passes the model's when
         its nuisance terms include ``loads``); 0 = the nominal loads are exact
+    fixture : (S, p) draws of the fixture geometry δg [m, rad], rows aligned with the
+        log-k draws (default: ``posterior_or_draws.fixture_draws()`` of a fit with the
+        ``fixture`` term); the linearised criteria are then taken on the stiffness block
+        with the geometry marginalised (:func:`stiffbayes.design.criteria.joint_covariance`).
+        Not with ``plan`` nor criterion "eig"
 
     Returns
     -------
@@ -336,10 +342,12 @@ def next_experiment(
     n = robot.n_joints
     if criterion not in CRITERIA:
         raise ConfigurationError(f"argument 'criterion': must be one of {', '.join(CRITERIA)}, got {criterion!r}")
+    if fixture is None and hasattr(posterior_or_draws, "fixture_draws"):
+        fixture = posterior_or_draws.fixture_draws()
     draws = _draws(posterior_or_draws, n, "posterior_or_draws")
-    cov = posterior_covariance(draws) if draws.shape[0] > 1 else None
-    if cov is None:
+    if draws.shape[0] < 2:
         raise ConfigurationError("argument 'posterior_or_draws': needs at least two draws (a covariance)")
+    cov = _design_covariance(draws, fixture, rig, criterion, plan)
     rng = np.random.default_rng(seed)
     sub = draws if draws.shape[0] <= n_draws else draws[rng.choice(draws.shape[0], int(n_draws), replace=False)]
     loading = None
@@ -396,7 +404,7 @@ def next_experiment(
         raise SafetyError(f"next_experiment: the proposed pose fails the envelope ({describe_reasons(int(np.asarray(codes)[0]))})")
     red = variance_reduction(sub, robot, rig.sensors, q_best[None], [loads[l_best]], cov=cov, load_sd=load_sd)[0, 0]
     unexc = unexcitable_joints(rig)
-    var_before = np.diag(cov).copy()
+    var_before = np.diag(cov)[:n].copy()
     name = rig.load_names[l_best]
     return Proposal(
         q=np.asarray(q_best, dtype=np.float64),
@@ -412,6 +420,20 @@ def next_experiment(
         n_candidates=int(q.shape[0]),
         unexcitable=unexc,
     )
+
+
+def _design_covariance(draws, fixture, rig, criterion, plan) -> np.ndarray:
+    """Σ of θ, or the joint Σ of (θ, δg) when fixture draws are given (and not all zero)."""
+    if fixture is None or not np.any(np.asarray(fixture, dtype=np.float64)):
+        return posterior_covariance(draws)
+    p = sum(geometry_size(s) for s in rig.sensors.values())
+    if np.ndim(fixture) != 2 or np.shape(fixture)[1] != p:
+        raise ConfigurationError(f"argument 'fixture': the draws have {np.shape(fixture)[-1] if np.ndim(fixture) else 0} geometry "
+                                 f"parameters but the rig's sensors have {p} (offset, anchor or axis of each, in the rig's order)")
+    if plan or criterion == "eig":
+        raise ConfigurationError("argument 'fixture': the fixture geometry is marginalised by the linearised criteria "
+                                 f"(A, D, worst, worst_rel, task), not by {'plan' if plan else 'criterion eig'}")
+    return joint_covariance(draws, fixture)
 
 
 def _plan_proposal(draws, rig, q, cov, *, target, prob, n_draws, seed) -> Proposal:

@@ -23,12 +23,11 @@ from stiffbayes.design.criteria import (
     CRITERIA,
     _Context,
     _context,
-    _eval_h,
     _load_arrays,
     _prepare,
     _sensor_tuple,
     _task_matrix,
-    _whitened_design,
+    _scores_at,
 )
 from stiffbayes.errors import ConfigurationError
 from stiffbayes.hardware.safety import pose_ok
@@ -57,8 +56,7 @@ def _refine_kernel(kind: str, robot, sensors: tuple, force, offset, ctx: _Contex
     (A and D on three candidate pools: equal to 4 digits).
     """
     def score(qc, l):
-        h = _whitened_design(robot, sensors, force[l][None], offset[l][None], qc)  # (1, M, n)
-        return _eval_h(kind, h, ctx)[0]
+        return _scores_at(kind, robot, sensors, force[l][None], offset[l][None], qc[None], ctx)[0, 0]
 
     def one(q_start, l, lo_c, hi_c):
         width = hi_c - lo_c
@@ -165,7 +163,7 @@ def _load_refinement(criterion, sub, robot, rig, cov, n_refine, target, prob, lo
 
     lin_kind = "D" if criterion == "eig" else criterion
     sens, _ = _sensor_tuple(rig.sensors)
-    key = (lin_kind, n_refine, sub.shape, len(sens), len(rig.loads))
+    key = (lin_kind, n_refine, sub.shape, np.shape(cov), len(sens), len(rig.loads))
     if key in _LOADED or (lin_kind == "task" and rig.task is None):
         return None
     _LOADED.add(key)

@@ -16,13 +16,23 @@ import numpy as np
 
 from stiffbayes.errors import DataError
 
-__all__ = ["read_log_k_draws"]
+__all__ = ["read_log_k_draws", "read_design_draws"]
 
 
 def read_log_k_draws(path) -> np.ndarray:
     """All draws of log k of a posterior file, shape (S, n), S = chains × draws.
 
     The same array, in the same order, as ``Posterior.from_netcdf(path).log_k_draws()``.
+    """
+    return read_design_draws(path)[0]
+
+
+def read_design_draws(path) -> tuple[np.ndarray, np.ndarray | None, tuple]:
+    """What the design needs of a posterior file: (log k (S, n), δg (S, p) or None, nuisance terms).
+
+    δg are the fixture draws of a fit with the ``fixture`` term, as
+    ``Posterior.from_netcdf(path).fixture_draws()``; the nuisance terms are the fit's
+    (``info["nuisance"]``), so the design marginalises what the fit had.
     """
     import h5netcdf
 
@@ -38,8 +48,28 @@ def read_log_k_draws(path) -> np.ndarray:
             if var is None or tuple(var.dimensions[:2]) != ("chain", "draw") or var.ndim != 3:
                 raise DataError(f"{path}: the posterior group has no log_k (chain, draw, joint) variable")
             a = np.asarray(var[...], dtype=np.float64)
+            info = _info(group.attrs["stiffbayes"])
+            fz = group.variables.get("fixture")
+            z = None if fz is None or fz.ndim != 3 else np.asarray(fz[...], dtype=np.float64)
     except DataError:
         raise
     except Exception as exc:  # noqa: BLE001 - h5py/h5netcdf raise several types for a bad file
         raise DataError(f"{path}: not a posterior netCDF file ({type(exc).__name__})") from None
-    return a.reshape(-1, a.shape[-1])
+    sd = info.get("fixture_sd")
+    fixture = None
+    if z is not None and isinstance(sd, list) and len(sd) == z.shape[-1]:
+        fixture = z.reshape(-1, z.shape[-1]) * np.asarray(sd, dtype=np.float64)[None, :]
+    nuisance = info.get("nuisance")
+    return a.reshape(-1, a.shape[-1]), fixture, tuple(str(t) for t in nuisance) if isinstance(nuisance, list) else ()
+
+
+def _info(attr) -> dict:
+    """The ``info`` of the file's ``stiffbayes`` attribute (JSON), {} where unreadable."""
+    import json
+
+    try:
+        meta = json.loads(attr if isinstance(attr, str) else bytes(attr).decode())
+    except (TypeError, ValueError):
+        return {}
+    info = meta.get("info") if isinstance(meta, dict) else None
+    return info if isinstance(info, dict) else {}

@@ -59,7 +59,7 @@ from stiffbayes.inference.exact_linear import _exact_linear
 from stiffbayes.inference.idata import _fixed_sigmas, _to_idata
 from stiffbayes.inference.mcmc import _emcee, _nuts
 from stiffbayes.inference.model import Design, check_options, design_from_dataset
-from stiffbayes.inference.models import attach_model, check_model
+from stiffbayes.inference.models import attach_model, check_model, fixture_info
 from stiffbayes.inference.posterior import Posterior
 from stiffbayes.inference.potential import _Config
 from stiffbayes.inference.priors import Prior, prior_from_meta
@@ -236,6 +236,7 @@ def fit_design(
     info.update(likelihood=cfg.likelihood, forward=cfg.forward, load_scale_sd=cfg.load_scale_sd, model=cfg.model_name,
                 nuisance=list(cfg.nuisance))
     info["sigma_fixed"] = _fixed_sigmas(design)
+    info.update(fixture_info(design, cfg.nuisance))
     idata = _to_idata(design, prior, cfg, samples, stats, log_likelihood=log_likelihood)
     checked = None
     if checks is not False:  # every model: the checks trace its own predictive means (inference.checks)

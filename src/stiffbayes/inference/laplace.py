@@ -29,7 +29,7 @@ from stiffbayes.data.table import load_dataset
 from stiffbayes.errors import ConfigurationError
 from stiffbayes.inference.idata import _fixed_sigmas, _to_idata
 from stiffbayes.inference.model import Design, design_from_rows
-from stiffbayes.inference.models import check_model
+from stiffbayes.inference.models import check_model, fixture_info
 from stiffbayes.inference.posterior import Posterior
 from stiffbayes.inference.potential import (
     LATENT_SITES,
@@ -100,7 +100,7 @@ class LaplaceState(eqx.Module):
         """The full :class:`Posterior` (InferenceData) of this approximation."""
         info = self.info()
         info.update(likelihood=self.cfg.likelihood, forward=self.cfg.forward, load_scale_sd=self.cfg.load_scale_sd, sigma_fixed=_fixed_sigmas(self.design),
-                    model=self.cfg.model_name, nuisance=list(self.cfg.nuisance))
+                    model=self.cfg.model_name, nuisance=list(self.cfg.nuisance), **fixture_info(self.design, self.cfg.nuisance))
         idata = _to_idata(self.design, self.prior, self.cfg, self.samples(), {}, log_likelihood=log_likelihood)
         return Posterior(idata, method="laplace", robot=self.design.robot, sensors=self.sensors, prior=self.prior,
                          identified=np.asarray(self.design.identified), robot_ref=self.robot_ref, info=info)

@@ -58,7 +58,7 @@ import numpy as np
 
 from stiffbayes.errors import ConfigurationError
 
-__all__ = ["MODELS", "NUISANCE", "EXTRA_SITES", "HD_PRIOR", "FIXTURE_TOLERANCE", "check_model", "attach_model",
+__all__ = ["MODELS", "NUISANCE", "EXTRA_SITES", "HD_PRIOR", "FIXTURE_TOLERANCE", "check_model", "fixture_sd", "fixture_info", "attach_model",
            "model_mean", "initial_values"]
 
 MODELS = ("vjm", "hd", "links")
@@ -154,29 +154,32 @@ def _default_links(robot, joints=None):
 
 
 def _geometry_params(sensor, tol):
-    """(names, sd) of the fixture parameters of one sensor, and a setter g -> sensor."""
-    import equinox as eqx
+    """(sd,) of the fixture parameters of one sensor (offset, then anchor or axis), and a setter g -> sensor."""
+    from stiffbayes.mechanics.sensors import WirePotentiometer, geometry_size, with_geometry
 
-    from stiffbayes.mechanics.sensors import DialGauge, JointEncoders, WirePotentiometer
+    size = geometry_size(sensor)
+    sd = [tol["offset_sd"]] * min(size, 3)
+    if size == 6:
+        sd += [tol["anchor_sd" if isinstance(sensor, WirePotentiometer) else "axis_sd"]] * 3
+    return np.asarray(sd, np.float64), lambda g: with_geometry(sensor, g)
 
-    if isinstance(sensor, JointEncoders):
-        return np.zeros(0), lambda g: sensor
-    sd = [tol["offset_sd"]] * 3
-    extra = None
-    if isinstance(sensor, WirePotentiometer):
-        sd += [tol["anchor_sd"]] * 3
-        extra = "anchor_base"
-    elif isinstance(sensor, DialGauge):
-        sd += [tol["axis_sd"]] * 3
-        extra = "axis_base"
 
-    def setter(g):
-        s = eqx.tree_at(lambda z: z.offset_tool, sensor, jnp.asarray(sensor.offset_tool) + g[:3])
-        if extra is not None:
-            s = eqx.tree_at(lambda z: getattr(z, extra), s, jnp.asarray(getattr(sensor, extra)) + g[3:6])
-        return s
+def fixture_info(design, nuisance) -> dict:
+    """``{"fixture_sd": [...]}`` for a posterior's info when the fit has the ``fixture`` term (else {}).
 
-    return np.asarray(sd, np.float64), setter
+    The fit samples z ~ N(0, 1) per geometry parameter; δg = sd · z (what the design
+    marginalises: :meth:`stiffbayes.inference.posterior.Posterior.fixture_draws`).
+    """
+    if "fixture" not in tuple(nuisance) or not design.extra or "fixture_sd" not in design.extra:
+        return {}
+    return {"fixture_sd": [float(v) for v in np.asarray(design.extra["fixture_sd"])]}
+
+
+def fixture_sd(sensors: dict, fixture_tolerance=None) -> np.ndarray:
+    """sd (p,) of every fixture parameter of the sensors, in the sensors' order (the ``fixture`` site)."""
+    tol = dict(FIXTURE_TOLERANCE, **dict(fixture_tolerance or {}))
+    sds = [_geometry_params(s, tol)[0] for s in sensors.values()]
+    return np.concatenate(sds) if sds else np.zeros(0)
 
 
 def attach_model(design, arrays, sensors, *, model="vjm", nuisance=(), links=None, fixture_tolerance=None, hd_ratios=None):

@@ -175,6 +175,19 @@ class Posterior:
         """All draws of k [Nm/rad], shape (S, n)."""
         return np.exp(self.log_k_draws())
 
+    def fixture_draws(self) -> np.ndarray | None:
+        """Draws of the fixture geometry δg (S, p) [m, rad], rows aligned with :meth:`log_k_draws`.
+
+        Only for a fit with the ``fixture`` nuisance term (else None): δg = sd · z with z
+        the fit's standardised site and sd its tolerances (``info["fixture_sd"]``), in the
+        order of the sensors (offset, then anchor or axis: :func:`stiffbayes.mechanics.sensors.geometry_size`).
+        The design marginalises them (:func:`stiffbayes.design.criteria.joint_covariance`).
+        """
+        z, sd = self._post("fixture"), self.info.get("fixture_sd")
+        if z is None or not sd:
+            return None
+        return z.reshape(-1, z.shape[-1]) * np.asarray(sd, dtype=np.float64)[None, :]
+
     def sigma_draws(self) -> dict:
         """Draws of each inferred σ: name -> (S,) [SI]."""
         a = self._post("sigma")
