@@ -257,3 +257,133 @@ def test_a_campaign_with_the_fixture_nuisance_designs_with_it(tmp_path):
     post = fitter.fixture(3)
     assert post.shape == (200, 9) and np.all(np.isfinite(post))
     assert np.allclose(post, fitter.state.posterior().fixture_draws())
+
+
+# ------------------------------------------------------- the hd model's design
+@pytest.fixture(scope="module")
+def hd_setup():
+    """UR5 with a point tracker, a light and a heavy mass, hd draws around the catalogue priors."""
+    from stiffbayes.inference.models import hd_prior_draws
+    from stiffbayes.mechanics.sensors import PointTracker
+
+    robot = load_robot("ur5")
+    rng = np.random.default_rng(3)
+    sensors = {"t": PointTracker((0.1, 0.0, 0.05), 2e-5)}
+    loads = [HangingMass(mass=1.0, offset_tool=np.array([0.3, 0.0, 0.0])), HangingMass(mass=8.0, offset_tool=np.array([0.3, 0.0, 0.0]))]
+    q = rng.uniform(-2.0, 2.0, size=(3, 6))
+    n = 6
+    draws = np.log(np.asarray(robot.nominal_stiffness)) + 0.2 * rng.standard_normal((12, n))
+    hd = hd_prior_draws(robot, 12, rng)
+    a = rng.standard_normal((5 * n, 5 * n))
+    scale = np.concatenate([np.full(n, 0.2), np.full(2 * n, 0.3), np.full(2 * n, 0.5)])
+    cov = scale[:, None] * (a @ a.T / (5 * n) + 0.3 * np.eye(5 * n)) * scale[None, :]
+    return robot, sensors, loads, q, draws, hd, cov
+
+
+def _hd_readings(robot, sensors, q, load, phi):
+    """y(φ) (M,) of the hd model at one pose and load: S̃ [φ(τ_g + Jᵀw) − φ(τ_g)], φ = (θ, r1, r3, t1, t2) (5n,)."""
+    from stiffbayes.inference.models import hd_curve
+    from stiffbayes.mechanics.elastostatics import gravity_torques
+    from stiffbayes.mechanics.joints import hd_differential
+    from stiffbayes.mechanics.loads import wrench_base
+    from stiffbayes.mechanics.sensors import sensor_jacobian
+    from stiffbayes.kinematics.chain import jacobian_base
+
+    n = robot.n_joints
+    p = np.asarray(phi).reshape(5, n)
+    s = np.concatenate([np.asarray(sensor_jacobian(robot, sen, q)) / float(sen.sigma) for sen in sensors.values()])
+    tau_w = np.asarray(jacobian_base(robot, q)).T @ np.asarray(wrench_base(robot, load, q))
+    dphi = np.asarray(hd_differential(hd_curve(*p), np.asarray(gravity_torques(robot, q)), tau_w))
+    return s @ dphi
+
+
+def test_hd_design_equals_the_exact_augmented_update_of_the_hd_readings(hd_setup):
+    """The hd model's criteria (K2 block, curve marginalised) against the exact update with
+    G by central differences of the hd readings themselves (rtol 1e-5)."""
+    robot, sensors, loads, q, draws, hd, cov = hd_setup
+    n = 6
+    got = {k: C.CRITERIA[k](draws, robot, sensors, q, loads, cov=cov, hd=hd) for k in ("A", "D", "worst")}
+    red_got = C.variance_reduction(draws, robot, sensors, q, loads, cov=cov, hd=hd)
+    want = {k: np.zeros((3, 2)) for k in got}
+    red = np.zeros((3, 2, n))
+    c_t = cov[:n, :n]
+    cond = cov[n:, n:] - cov[n:, :n] @ np.linalg.solve(c_t, cov[:n, n:])
+    for i, j in np.ndindex(3, 2):
+        vals = {k: [] for k in got}
+        for s in range(draws.shape[0]):
+            phi = np.concatenate([draws[s], hd[s].reshape(-1)])
+            step = 1e-6
+            g = np.stack([(_hd_readings(robot, sensors, q[i], loads[j], phi + step * e) - _hd_readings(robot, sensors, q[i], loads[j], phi - step * e))
+                          / (2 * step) for e in np.eye(5 * n)], -1)
+            m = g.shape[0]
+            post = (cov - cov @ g.T @ np.linalg.solve(np.eye(m) + g @ cov @ g.T, g @ cov))[:n, :n]
+            vals["A"].append(np.trace(c_t) - np.trace(post))
+            vals["D"].append(0.5 * (np.linalg.slogdet(c_t)[1] - np.linalg.slogdet(post)[1]))
+            vals["worst"].append(np.max(np.diag(c_t)) - np.max(np.diag(post)))
+            red[i, j] += (np.diag(c_t) - np.diag(post)) / draws.shape[0]
+            f = g[:, n:]
+            assert np.isfinite(np.linalg.slogdet(np.eye(m) + f @ cond @ f.T)[1])
+        for k in got:
+            want[k][i, j] = np.mean(vals[k])
+    for k in got:
+        np.testing.assert_allclose(got[k], want[k], rtol=1e-5, err_msg=k)
+    np.testing.assert_allclose(red_got, red, rtol=1e-5, atol=1e-8 * np.max(red))
+
+
+def test_hd_design_needs_its_joint_covariance_and_aligned_draws(hd_setup):
+    from stiffbayes.errors import ConfigurationError
+
+    robot, sensors, loads, q, draws, hd, cov = hd_setup
+    with pytest.raises(ConfigurationError, match="argument 'cov': the hd model needs the joint covariance"):
+        C.criterion_a(draws, robot, sensors, q, loads, hd=hd)
+    with pytest.raises(ConfigurationError, match=r"argument 'hd': expected finite \(12, 4, 6\)"):
+        C.criterion_a(draws, robot, sensors, q, loads, cov=cov, hd=hd[:5])
+    with pytest.raises(ConfigurationError, match=r"argument 'cov': expected a finite \(30, 30\) or \(33, 33\)"):
+        C.criterion_a(draws, robot, sensors, q, loads, cov=cov[:6, :6], hd=hd)
+    with pytest.raises(ConfigurationError, match="criterion 'task'"):
+        C.criterion_task(draws, robot, sensors, q, loads, cov=cov, hd=hd, task=(q[0], np.ones(6)))
+
+
+def test_hd_design_weighs_light_loads_up_against_heavy_ones(hd_setup):
+    """The hd design scores a load by where its torque window lies on the curve: relative
+    to the 8 kg mass, the 1 kg mass (a window inside the low-torque slopes) is worth more
+    than the linear-spring design says, on every candidate pose."""
+    robot, sensors, loads, q, draws, hd, cov = hd_setup
+    for kind in ("A", "D"):
+        lin = C.CRITERIA[kind](draws, robot, sensors, q, loads)
+        hdm = C.CRITERIA[kind](draws, robot, sensors, q, loads, cov=cov, hd=hd)
+        assert np.all(hdm[:, 0] / hdm[:, 1] > lin[:, 0] / lin[:, 1]), kind
+
+
+def test_a_campaign_of_the_hd_model_designs_with_its_curve(tmp_path):
+    """model = "hd": the design gets the curve's draws (priors before the first experiment,
+    the Laplace state's after), aligned with the log-k draws."""
+    from stiffbayes.campaign import loop as L
+    from stiffbayes.campaign.rig import rig_from_dict
+    from stiffbayes.campaign.store import CampaignStore
+    from stiffbayes.inference.priors import default_prior
+
+    rig = rig_from_dict({
+        "robot": "ur5",
+        "sensors": {"tracker": {"type": "point_tracker", "offset": [0.2, 0.0, 0.1], "sigma": 2e-5}},
+        "loads": {"light": {"type": "hanging_mass", "mass": 1.0, "offset": [0.45, 0.0, 0.0]},
+                  "heavy": {"type": "hanging_mass", "mass": 5.0, "offset": [0.45, 0.0, 0.0]}},
+        "safety": {"table_z": 0.0, "box_lo": [-1.0, -1.0, 0.0], "box_hi": [1.0, 1.0, 1.1], "sigma_min": 0.05},
+    }, where="test rig")
+    sim = L.simulation_from_dict({"truth_seed": 2, "seed": 2, "harmonic_drive": True}, rig.robot, "test")
+    s = L.CampaignSettings(strategy="adaptive", criterion="D", target=1e-4, max_experiments=3, seed=2, n_candidates=128,
+                           laplace_draws=200, final_method="laplace", refine=False, model="hd")
+    path = tmp_path / "hd.db"
+    L.run_campaign(L.CampaignConfig(rig=rig, settings=s, simulation=sim, source="test"), path, progress=False)
+    with CampaignStore(path, create=False) as st:
+        exps = st.experiments()
+        frame, _ = st.readings_table()
+    assert (exps.status == "measured").sum() == 3 and np.all(np.isfinite(exps.score.to_numpy(dtype=float)))
+    fitter = L._Fitter(rig, default_prior(rig.robot), s)
+    prior_hd = fitter.hd(0)
+    assert prior_hd.shape == (200, 4, 6) and 0.25 < np.std(prior_hd[:, 0]) < 0.35  # the catalogue prior's 0.3 on log K1/K2
+    fitter.update(frame, 3)
+    post = fitter.hd(3)
+    assert post.shape == (200, 4, 6)
+    np.testing.assert_allclose(post, fitter.state.posterior().hd_draws())
+    assert L._Fitter(rig, default_prior(rig.robot), L.CampaignSettings(strategy="adaptive")).hd(0) is None  # vjm: no curve

@@ -174,8 +174,8 @@ class _Proposer:
                           f"thesis protocol (seed 000 §5.2), zone {t.zone_name[i] or 'outside'}, load {rig.load_names[li]!r}")
                          for i in range(len(t.q))]
 
-    def propose(self, step: int, draws: np.ndarray, slot: int, excluded: set, fixture=None) -> PlannedExperiment | None:
-        """The next experiment; ``fixture`` (S, p): the fit's fixture-geometry draws, marginalised by the design."""
+    def propose(self, step: int, draws: np.ndarray, slot: int, excluded: set, fixture=None, hd=None) -> PlannedExperiment | None:
+        """The next experiment; ``fixture`` (S, p) / ``hd`` (S, 4, n): the fit's draws of them, which the design marginalises."""
         from stiffbayes.design.proposals import next_experiment
 
         s, rig = self.s, self.rig
@@ -208,7 +208,8 @@ class _Proposer:
         prop = next_experiment(draws, rig, criterion=s.criterion, n_draws=s.n_draws, seed=s.seed * 100003 + step,
                                refine=s.refine and not excluded and not plan, candidates=pool, target=s.target, prob=s.prob, plan=plan,
                                load_sd=LOAD_FACTOR_SD if "loads" in s.nuisance and s.criterion != "eig" else 0.0,
-                               fixture=fixture if s.criterion != "eig" and not plan else None)
+                               fixture=fixture if s.criterion != "eig" and not plan else None,
+                               hd=hd if s.criterion in ("A", "D", "worst", "worst_rel") and not plan else None)
         tag = {"adaptive": s.criterion, "plan": "plan"}.get(s.strategy, f"oracle-{s.criterion}")
         near = int(np.argmin(np.sum((self.pool - prop.q) ** 2, axis=1)))  # the candidate it came from (or was refined from)
         return PlannedExperiment(np.asarray(prop.q), int(prop.load_index), tag, float(prop.score), prop.why, pool_index=near)
@@ -278,6 +279,18 @@ class _Fitter:
             return rng.standard_normal((self.s.laplace_draws, sd.size)) * sd[None, :]
         z, extra = self.state.draws.get("fixture"), self.state.design.extra or {}
         return None if z is None or "fixture_sd" not in extra else np.asarray(z) * np.asarray(extra["fixture_sd"])[None, :]
+
+    def hd(self, step: int) -> np.ndarray | None:
+        """Draws (S, 4, n) of the hd curve's parameters (model ``hd``), else None: of the current
+        Laplace state, before the first experiment of their priors (aligned with :meth:`prior_draws`)."""
+        from stiffbayes.inference.models import HD_SITES, hd_prior_draws
+
+        if self.s.model != "hd":
+            return None
+        if self.state is None:
+            rng = np.random.default_rng(np.random.SeedSequence([self.s.seed, step, 0x4D]))
+            return hd_prior_draws(self.rig.robot, self.s.laplace_draws, rng)
+        return np.stack([np.asarray(self.state.draws[k]) for k in HD_SITES], axis=1)
 
     def checks(self) -> dict | None:
         """The model checks (:mod:`stiffbayes.inference.checks`) of the current Laplace state."""
@@ -431,7 +444,7 @@ class _Session:
                 if redo:
                     plan = redo.pop(0)
                 else:
-                    plan = proposer.propose(n_done, draws, next_slot, excluded, fixture=fitter.fixture(n_done))
+                    plan = proposer.propose(n_done, draws, next_slot, excluded, fixture=fitter.fixture(n_done), hd=fitter.hd(n_done))
                     if plan is None:
                         reason = "plan_exhausted"
                         final = fitter.final(store.readings_table()[0], s.final_method)
@@ -630,7 +643,7 @@ def dry_run(config_or_rig, *, n: int | None = None, strategy: str | None = None,
     speed, acc = float(rig.envelope.speed_cap), float(rig.envelope.acc_cap)
     out(f"dry run: {s.strategy} campaign on rig {rig.name!r} ({rig.robot.name}); home q = {np.round(home, 4).tolist()} rad; nothing moves")
     for i in range(count):
-        plan = proposer.propose(i, fitter.prior_draws(i), i, set(), fixture=fitter.fixture(i))
+        plan = proposer.propose(i, fitter.prior_draws(i), i, set(), fixture=fitter.fixture(i), hd=fitter.hd(i))
         if plan is None:
             break
         plans.append(plan)

@@ -63,7 +63,17 @@ with the ``fixture`` term), the new reading is linearised in φ,
 G_s = [−H̃ D_s, ∂(H̃ x_s)/∂g], and every criterion is taken on the θ block of the
 updated joint covariance (D: the mutual information of y and θ with δg integrated
 out); :func:`_eval_h`'s packed algebra becomes a dense M × (n + p) one
-(:func:`_eval_aug`), ∂H̃/∂g by forward-mode differentiation of the kinematics.
+(:func:`_eval_joint`), ∂S̃/∂g by forward-mode differentiation of the kinematics.
+
+The hd model (issue 12): with ``hd`` (S, 4, n), each draw's curve parameters (log K1/K2,
+log K3/K2, log T1, log T2 per joint, aligned with ``draws``) and ``cov`` the joint Σ of
+(θ, hd parameters[, δg]), the readings are the hd model's,
+y = S̃(q) [φ(τ_g(q) + Jᵀw) − φ(τ_g(q))] (the gravity preload of each pose included;
+:mod:`stiffbayes.inference.models`), linearised in all parameters at each draw. A and D
+are taken on the slopes block (log K2, log K1/K2, log K3/K2), the breakpoints
+marginalised: a load then counts by where its torque window lies on the curve, so that
+the rig's loads and poses are chosen to separate the slopes; worst and worst_rel stay on
+log K2 (the reported stiffness, the stopping rule's). ``task`` is of the vjm model only.
 
 All linearised criteria reduce to traces and log-determinants of M×M matrices
 G̃ Q_s G̃ᵀ = H̃ (D_s Q D_s) H̃ᵀ, so H̃ = R^{-1/2} H is computed once per candidate
@@ -90,6 +100,8 @@ from stiffbayes.kinematics._native import TARGET as _NATIVE_TARGET
 from stiffbayes.kinematics._native import available as _native_available
 from stiffbayes.errors import ConfigurationError
 from stiffbayes.kinematics.chain import fk, jacobian_base
+from stiffbayes.inference.models import HD_SITES
+from stiffbayes.mechanics.elastostatics import gravity_torques
 from stiffbayes.mechanics.loads import force_and_offset
 from stiffbayes.mechanics.sensors import Sensor, geometry_size, sensor_jacobian, with_geometry
 
@@ -114,6 +126,8 @@ __all__ = [
 ]
 
 _LINEAR_KINDS = ("A", "D", "worst", "worst_rel", "task")
+#: parameter kinds of the hd model's slopes block (log K2, log K1/K2, log K3/K2): what A and D are taken on
+HD_SLOPES = 3
 #: sharpness β of the smooth maximum of criterion "worst_rel"
 WORST_REL_BETA = 8.0
 #: default nested Monte-Carlo sizes of the ``eig`` criterion (outer N, inner M)
@@ -188,12 +202,13 @@ def _candidates(q, n: int) -> np.ndarray:
     return a
 
 
-def posterior_covariance(draws, cov=None, n_fixture: int = 0) -> np.ndarray:
+def posterior_covariance(draws, cov=None, n_extra: int = 0, required: int = 0) -> np.ndarray:
     """Σ of θ = log k: ``cov`` if given, else the sample covariance of the draws.
 
-    ``cov`` may be (n, n), or (n + p, n + p) with ``n_fixture`` = p > 0: the joint Σ of
-    (θ, δg), δg the fixture geometry (:func:`joint_covariance`), which the criteria
-    then marginalise.
+    ``cov`` may be (n, n), or (n + e, n + e) with e = ``n_extra`` > 0 nuisance
+    parameters ν: the joint Σ of (θ, ν) (:func:`joint_covariance`: the hd curve's
+    parameters, then the fixture geometry δg), which the criteria then marginalise. The
+    first ``optional`` of them (the fixture) may be left out: (n + optional, …) is also taken.
     """
     d = np.asarray(draws, dtype=np.float64)
     n = d.shape[1]
@@ -203,9 +218,9 @@ def posterior_covariance(draws, cov=None, n_fixture: int = 0) -> np.ndarray:
         c = np.cov(d, rowvar=False).reshape(n, n)
     else:
         c = np.asarray(cov, dtype=np.float64)
-        sizes = {(n, n)} | ({(n + n_fixture, n + n_fixture)} if n_fixture else set())
-        if c.shape not in sizes or not np.all(np.isfinite(c)):
-            want = " or ".join(str(z) for z in sorted(sizes))
+        sizes = {n + required, n + n_extra}
+        if c.ndim != 2 or c.shape[0] != c.shape[1] or c.shape[0] not in sizes or not np.all(np.isfinite(c)):
+            want = " or ".join(f"({z}, {z})" for z in sorted(sizes))
             raise ConfigurationError(f"argument 'cov': expected a finite {want} covariance, got shape {c.shape}")
     c = 0.5 * (c + c.T)
     if np.min(np.linalg.eigvalsh(c)) < -1e-12 * max(1.0, float(np.max(np.abs(np.diag(c))))):
@@ -213,27 +228,36 @@ def posterior_covariance(draws, cov=None, n_fixture: int = 0) -> np.ndarray:
     return c
 
 
-def joint_covariance(draws, fixture) -> np.ndarray:
-    r"""Joint covariance (n + p, n + p) of θ = log k (S, n) and the fixture geometry δg (S, p).
+def joint_covariance(draws, fixture=None, hd=None) -> np.ndarray:
+    r"""Joint covariance of θ = log k (S, n), the hd parameters (S, 4, n) and the fixture geometry δg (S, p).
 
-    The rows of ``draws`` and ``fixture`` are the same posterior draws (a fit with the
-    ``fixture`` nuisance term: :func:`stiffbayes.inference.posterior.Posterior.fixture_draws`).
-    Passed as ``cov`` to a criterion, the geometry is marginalised: the criterion is
-    taken on the stiffness block of the updated joint covariance.
+    The order is θ, then ``hd`` by site (:data:`stiffbayes.inference.models.HD_SITES`,
+    each n joints), then δg. The rows are the same posterior draws (a fit of the
+    ``hd`` model, or with the ``fixture`` nuisance term:
+    :meth:`stiffbayes.inference.posterior.Posterior.fixture_draws`, ``hd_draws``).
+    Passed as ``cov`` to a criterion (with ``hd`` for the hd model), the nuisance is
+    marginalised: the criterion is taken on the stiffness block of the updated joint covariance.
     """
     d = np.asarray(draws, dtype=np.float64)
-    try:
-        f = np.asarray(fixture, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise ConfigurationError("argument 'fixture': not a numeric (S, p) array of fixture draws") from None
-    if f.ndim != 2 or d.ndim != 2 or f.shape[0] != d.shape[0] or d.shape[0] < 2 or not np.all(np.isfinite(f)):
-        raise ConfigurationError(f"argument 'fixture': expected finite ({d.shape[0]}, p) draws aligned with the log-k draws, got {f.shape}")
-    return np.cov(np.hstack([d, f]), rowvar=False).reshape(d.shape[1] + f.shape[1], -1)
+    parts = [d]
+    for name, a in (("hd", hd), ("fixture", fixture)):
+        if a is None:
+            continue
+        try:
+            f = np.asarray(a, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ConfigurationError(f"argument {name!r}: not a numeric array of draws") from None
+        f = f.reshape(f.shape[0], -1) if f.ndim >= 2 else f
+        if f.ndim != 2 or d.ndim != 2 or f.shape[0] != d.shape[0] or d.shape[0] < 2 or not np.all(np.isfinite(f)):
+            raise ConfigurationError(f"argument {name!r}: expected finite draws aligned with the {d.shape[0]} log-k draws, got {np.shape(a)}")
+        parts.append(f)
+    x = np.hstack(parts)
+    return np.cov(x, rowvar=False).reshape(x.shape[1], x.shape[1])
 
 
 # ============================================================== linear model
-def _whitened_design(robot, sensors: tuple, force, offset, q):
-    """H̃ = R^{-1/2} H for every load, shape (..., L, M, n); q (..., n)."""
+def _design_parts(robot, sensors: tuple, force, offset, q):
+    """S̃ = R^{-1/2} S(q) (..., M, n), the sensors' whitened Jacobians, and τ = Jᵀw (..., L, n) of every load."""
     t = fk(robot, q)
     jac = jacobian_base(robot, q)
     r_base = jnp.einsum("...ij,lj->...li", t[..., :3, :3], offset)  # (..., L, 3)
@@ -241,6 +265,12 @@ def _whitened_design(robot, sensors: tuple, force, offset, q):
     w = jnp.concatenate([f, jnp.cross(r_base, f)], axis=-1)  # (..., L, 6), loads.wrench_base
     tau = jnp.einsum("...kn,...lk->...ln", jac, w)  # J^T w (seed 000 eq. 64)
     s = jnp.concatenate([sensor_jacobian(robot, sen, q) / sen.sigma for sen in sensors], axis=-2)  # (..., M, n)
+    return s, tau
+
+
+def _whitened_design(robot, sensors: tuple, force, offset, q):
+    """H̃ = R^{-1/2} H = S̃ diag(τ) for every load, shape (..., L, M, n); q (..., n)."""
+    s, tau = _design_parts(robot, sensors, force, offset, q)
     return s[..., None, :, :] * tau[..., :, None, :]
 
 
@@ -288,13 +318,14 @@ class _Context(eqx.Module):
     w: jnp.ndarray
     t2: jnp.ndarray  # (n,) target variances s_j² of criterion "worst_rel"
     load_var: jnp.ndarray  # () s_L², variance of the new experiment's load factor (0: nominal loads exact)
-    cov_aug: jnp.ndarray  # (n + p, n + p) joint Σ of (θ, δg), p fixture parameters (p = 0: no fixture term)
-    cond: jnp.ndarray  # (p, p) Σ_{g|θ} = Σ_gg − Σ_gθ Σ_θθ⁻¹ Σ_θg (criterion D)
+    cov_aug: jnp.ndarray  # (P, P) joint Σ of (θ, ν): ν the hd curve's parameters then δg (P = n: neither)
+    cond: jnp.ndarray  # (P − b, P − b) Σ_{ν|β} = Σ_νν − Σ_νβ Σ_ββ⁻¹ Σ_βν, β the criterion's block of b (module docstring)
     task_h: jnp.ndarray  # (3, n) H_t of criterion "task" (zeros otherwise)
+    hd: jnp.ndarray  # (S, 4, n) the draws' hd parameters (log K1/K2, log K3/K2, log T1, log T2), or (0,): the vjm model
 
 
-def _context(kind: str, draws: np.ndarray, cov: np.ndarray, task_h=None, target_sd=None, load_sd: float = 0.0) -> _Context:
-    """The criterion's context; ``cov`` is Σ of θ (n, n) or the joint Σ of (θ, δg) (n + p, n + p)."""
+def _context(kind: str, draws: np.ndarray, cov: np.ndarray, task_h=None, target_sd=None, load_sd: float = 0.0, hd=None) -> _Context:
+    """The criterion's context; ``cov`` is Σ of θ (n, n) or the joint Σ of (θ, ν) (module docstring); ``hd`` (S, 4, n)."""
     n = draws.shape[1]
     cov_aug = np.asarray(cov, dtype=np.float64)
     cov = cov_aug[:n, :n]
@@ -312,19 +343,26 @@ def _context(kind: str, draws: np.ndarray, cov: np.ndarray, task_h=None, target_
     ls = float(load_sd)
     if not (np.isfinite(ls) and ls >= 0.0):
         raise ConfigurationError(f"argument 'load_sd': must be a number >= 0 (sd of the load factor), got {load_sd!r}")
-    cgt = cov_aug[n:, :n]
-    cond = cov_aug[n:, n:] - cgt @ np.linalg.pinv(cov) @ cgt.T
+    nb = n * (HD_SLOPES if hd is not None and kind in ("A", "D") else 1)  # the block the criterion is taken on
+    cgt = cov_aug[nb:, :nb]
+    cond = cov_aug[nb:, nb:] - cgt @ np.linalg.pinv(cov_aug[:nb, :nb]) @ cgt.T
     cond = 0.5 * (cond + cond.T)
     w_, v_ = np.linalg.eigh(cond) if cond.size else (np.zeros(0), np.zeros((0, 0)))
     cond = (v_ * np.maximum(w_, 0.0)) @ v_.T  # PSD (round-off of a nearly degenerate Σ)
     return _Context(x=device_array(x), cov=device_array(cov), v_sig=device_array(_pack(sig_s)), v_q=device_array(_pack(q_s)),
                     w=device_array(w), t2=device_array(t2), load_var=device_array(ls * ls), cov_aug=device_array(cov_aug),
-                    cond=device_array(cond), task_h=device_array(ht))
+                    cond=device_array(cond), task_h=device_array(ht), hd=device_array(np.zeros(0) if hd is None else hd))
 
 
 def _n_fixture(ctx: _Context) -> int:
     """p, the fixture parameters marginalised (static: a shape)."""
-    return ctx.cov_aug.shape[0] - ctx.cov.shape[0]
+    n = ctx.cov.shape[0]
+    return ctx.cov_aug.shape[0] - n * (1 + len(HD_SITES) * _is_hd(ctx))
+
+
+def _is_hd(ctx: _Context) -> bool:
+    """Whether the criterion is of the hd model (static: a shape)."""
+    return ctx.hd.ndim == 3
 
 
 def _eval_h(kind: str, h, ctx: _Context):
@@ -366,40 +404,79 @@ def _from_reduction(kind: str, d, ctx: _Context):
     return jnp.mean(per, axis=0)
 
 
-def _eval_aug(kind: str, h, dh, ctx: _Context):
-    r"""Criterion of H̃ (X, M, n) with the fixture geometry marginalised: (X,), or (n, X) for "reduction".
+def _eval_joint(kind: str, g, mu, ctx: _Context):
+    r"""Criterion of the readings' Jacobian G (X, S, M, P) in φ = (θ, ν): (X,), or (n, X) for "reduction".
 
-    ``dh`` (X, M, n, p) = ∂H̃/∂g. The linearised readings of the augmented parameters
-    φ = (θ, δg) at draw s are G_s = [−H̃ D_s, Σ_j ∂H̃_{·j}/∂g x_sj] (M × (n + p)); with
-    Σ_φ the joint posterior covariance, S_s = I + G_s Σ_φ G_sᵀ (+ s_L² μ̃ μ̃ᵀ) and the
-    updated covariance of θ is the θθ block of Σ_φ − Σ_φ G_sᵀ S_s⁻¹ G_s Σ_φ, so with
-    B_s = G_s Σ_φ[:, θ] (M × n):
+    ``mu`` (X, S, M) is ∂y/∂ε of the load factor. With Σ_φ the joint posterior
+    covariance, S_s = I + G_s Σ_φ G_sᵀ (+ s_L² μ̃ μ̃ᵀ), and the updated covariance of θ
+    is the θθ block of Σ_φ − Σ_φ G_sᵀ S_s⁻¹ G_s Σ_φ, so with B_s = G_s Σ_φ[:, θ] (M × n):
 
     - A: tr(S_s⁻¹ B_s B_sᵀ); task: tr(S_s⁻¹ B_s D_s H_tᵀ H_t D_s B_sᵀ);
     - reduction / worst / worst_rel: d_sj = (B_sᵀ S_s⁻¹ B_s)_jj;
-    - D: I(y; θ) = ½ log det S_s − ½ log det(I + F_s Σ_{g|θ} F_sᵀ + s_L² μ̃ μ̃ᵀ), F_s the
-      last p columns of G_s (the readings' entropy given θ keeps the geometry's).
+    - D: I(y; θ) = ½ log det S_s − ½ log det(I + F_s Σ_{ν|θ} F_sᵀ + s_L² μ̃ μ̃ᵀ), F_s the
+      ν columns of G_s (the readings' entropy given θ keeps the nuisance's).
 
     Dense per (candidate, draw): the packed form of :func:`_eval_h` would need
-    n(1 + p) packed columns; these matrices are small (M ≤ ~9, n + p ≤ ~24).
+    n(1 + p) packed columns; these matrices are small (M ≤ ~9, P ≤ ~40).
     """
-    n = h.shape[-1]
-    x = ctx.x  # (S, n)
-    g = jnp.concatenate([-h[:, None] * x[None, :, None, :], jnp.einsum("xmnp,sn->xsmp", dh, x)], axis=-1)  # (X, S, M, n+p)
-    mu = jnp.einsum("xmn,sn->xsm", h, x)
-    eye = jnp.eye(h.shape[-2])
+    n = ctx.cov.shape[0]
+    nb = ctx.cov_aug.shape[0] - ctx.cond.shape[0]  # the criterion's block: θ, or the hd slopes for A and D
+    eye = jnp.eye(g.shape[-2])
     lm = ctx.load_var * mu[..., :, None] * mu[..., None, :]
     inv, logdet = _spd_inverse_logdet(eye + jnp.einsum("xsai,ij,xsbj->xsab", g, ctx.cov_aug, g) + lm)
     if kind == "D":
-        f = g[..., n:]
+        f = g[..., nb:]
         _, logdet_g = _spd_inverse_logdet(eye + jnp.einsum("xsai,ij,xsbj->xsab", f, ctx.cond, f) + lm)
         return 0.5 * jnp.mean(logdet - logdet_g, axis=1)
-    bm = jnp.einsum("xsai,ij->xsaj", g, ctx.cov_aug[:, :n])  # (X, S, M, n)
+    bm = jnp.einsum("xsai,ij->xsaj", g, ctx.cov_aug[:, :nb if kind == "A" else n])  # (X, S, M, b or n)
     if kind in ("A", "task"):
         if kind == "task":
-            bm = jnp.einsum("xsaj,sj,tj->xsat", bm, x, ctx.task_h)
+            bm = jnp.einsum("xsaj,sj,tj->xsat", bm, ctx.x, ctx.task_h)
         return jnp.mean(jnp.einsum("xsab,xsat,xsbt->xs", inv, bm, bm), axis=1)
     return _from_reduction(kind, jnp.einsum("xsab,xsaj,xsbj->sjx", inv, bm, bm), ctx)
+
+
+def _joint_columns(s, ds, tau_w, tau_g, ctx: _Context):
+    r"""G (X, S, M, P) and μ (X, S, M) of the readings y = S̃ Δφ, per (candidate × load) and draw.
+
+    ``s`` (X, M, n) = S̃, ``ds`` (X, M, n, p) = ∂S̃/∂g or None, ``tau_w`` (X, n) the
+    load's torques, ``tau_g`` (X, n) the gravity preload (hd). The joint deflection Δφ is
+
+    - vjm: Δφ = τ_w ⊙ x_s, ∂Δφ/∂θ_j = −τ_wj x_sj;
+    - hd: Δφ = φ(τ_g + τ_w) − φ(τ_g), φ the smooth three-slope curve of the draw's
+      (θ, log K1/K2, log K3/K2, log T1, log T2) (:func:`stiffbayes.inference.models.hd_curve`),
+      each joint's derivatives by forward mode (one tangent per parameter kind: a
+      joint's Δφ depends on its own parameters only);
+
+    G = [S̃ ∂Δφ/∂θ, S̃ ∂Δφ/∂ν_hd, (∂S̃/∂g) Δφ] and μ = S̃ ∂Δφ/∂ε, the load factor
+    scaling τ_w (vjm: μ = S̃ Δφ = H̃ x_s).
+    """
+    if _is_hd(ctx):
+        from stiffbayes.inference.models import hd_curve
+        from stiffbayes.mechanics.joints import hd_compliance, hd_deflection
+
+        th = jnp.log(1.0 / ctx.x)  # (S, n)
+        pars = (th,) + tuple(ctx.hd[:, i] for i in range(len(HD_SITES)))
+        tg, tw = tau_g[:, None, :], tau_w[:, None, :]  # (X, 1, n)
+
+        def dphi(*p):
+            curve = hd_curve(*p)
+            return hd_deflection(curve, tg + tw) - hd_deflection(curve, tg)
+
+        ones = jnp.ones_like(th)
+        cols = []
+        for i in range(len(pars)):
+            tangents = tuple(ones if j == i else jnp.zeros_like(th) for j in range(len(pars)))
+            delta, d_i = jax.jvp(dphi, pars, tangents)
+            cols.append(d_i)  # (X, S, n)
+        dl = hd_compliance(hd_curve(*pars), tg + tw) * tw  # ∂Δφ/∂ε
+    else:
+        delta = tau_w[:, None, :] * ctx.x[None]  # (X, S, n)
+        cols, dl = [-delta], delta
+    g = [s[:, None] * c[:, :, None, :] for c in cols]  # each (X, S, M, n)
+    if ds is not None:
+        g.append(jnp.einsum("xmnp,xsn->xsmp", ds, delta))
+    return jnp.concatenate(g, axis=-1), jnp.einsum("xmn,xsn->xsm", s, dl)
 
 
 def _moved(sensors: tuple, g) -> tuple:
@@ -415,13 +492,22 @@ def _moved(sensors: tuple, g) -> tuple:
 def _scores_at(kind: str, robot, sensors: tuple, force, offset, q, ctx: _Context):
     """Criterion of every (pose, load): q (B, n) -> (B, L), or (B, L, n) for "reduction"."""
     p = _n_fixture(ctx)
-    h = _whitened_design(robot, sensors, force, offset, q)  # (B, L, M, n)
-    b, l, m, n = h.shape
-    if p:
-        dh = jax.jacfwd(lambda g: _whitened_design(robot, _moved(sensors, g), force, offset, q))(jnp.zeros(p))
-        out = _eval_aug(kind, h.reshape(b * l, m, n), dh.reshape(b * l, m, n, p), ctx)
-    else:
+    n = q.shape[-1]
+    if not p and not _is_hd(ctx):
+        h = _whitened_design(robot, sensors, force, offset, q)  # (B, L, M, n)
+        b, l, m, _ = h.shape
         out = _eval_h(kind, h.reshape(b * l, m, n), ctx)
+    else:
+        s, tau = _design_parts(robot, sensors, force, offset, q)  # (B, M, n), (B, L, n)
+        b, l, m = q.shape[0], tau.shape[1], s.shape[-2]
+        sx = jnp.broadcast_to(s[:, None], (b, l, m, n)).reshape(b * l, m, n)
+        ds = None
+        if p:
+            ds = jax.jacfwd(lambda g: _design_parts(robot, _moved(sensors, g), force, offset, q)[0])(jnp.zeros(p))  # (B, M, n, p)
+            ds = jnp.broadcast_to(ds[:, None], (b, l, m, n, p)).reshape(b * l, m, n, p)
+        tau_g = jnp.broadcast_to(gravity_torques(robot, q)[:, None], (b, l, n)).reshape(b * l, n) if _is_hd(ctx) else None
+        g, mu = _joint_columns(sx, ds, tau.reshape(b * l, n), tau_g, ctx)
+        out = _eval_joint(kind, g, mu, ctx)
     if kind == "reduction":
         return jnp.transpose(out.reshape(n, b, l), (1, 2, 0))  # (B, L, n)
     return out.reshape(b, l)
@@ -471,14 +557,32 @@ def _eig_scores(robot, sensors: tuple, force, offset, q, x_outer, x_inner, noise
 
 
 # =========================================================== public criteria
-def _prepare(draws, robot, sensors, q, loads, cov):
+def _prepare(draws, robot, sensors, q, loads, cov, hd=None):
     n = robot.n_joints
     d = _draws(draws, n)
     sens, names = _sensor_tuple(sensors)
     qa = _candidates(q, n)
     force, offset = _load_arrays(robot, loads)
-    c = posterior_covariance(d, cov, sum(geometry_size(s) for s in sens))
-    return d, sens, names, qa, force, offset, c
+    h = _hd_draws(hd, d)
+    n_hd = 0 if h is None else len(HD_SITES) * n
+    if h is not None and cov is None:
+        raise ConfigurationError("argument 'cov': the hd model needs the joint covariance of (log k, hd parameters) (joint_covariance)")
+    c = posterior_covariance(d, cov, n_hd + sum(geometry_size(s) for s in sens), required=n_hd)
+    return d, sens, names, qa, force, offset, c, h
+
+
+def _hd_draws(hd, d: np.ndarray) -> np.ndarray | None:
+    """The draws' hd parameters as (S, 4, n) (sites :data:`stiffbayes.inference.models.HD_SITES`), or None."""
+    if hd is None:
+        return None
+    try:
+        a = np.asarray(hd, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ConfigurationError("argument 'hd': not a numeric (S, 4, n) array of hd-parameter draws") from None
+    if a.shape != (d.shape[0], len(HD_SITES), d.shape[1]) or not np.all(np.isfinite(a)):
+        raise ConfigurationError(f"argument 'hd': expected finite ({d.shape[0]}, {len(HD_SITES)}, {d.shape[1]}) draws "
+                                 f"({', '.join(HD_SITES)}) aligned with the log-k draws, got {a.shape}")
+    return a
 
 
 def _padded(qa: np.ndarray) -> jnp.ndarray:
@@ -486,13 +590,15 @@ def _padded(qa: np.ndarray) -> jnp.ndarray:
     return device_array(pad_rows(qa, bucket(qa.shape[0])))
 
 
-def _linear(kind, draws, robot, sensors, q, loads, cov, batch_size, task_h=None, target_sd=None, load_sd: float = 0.0):
-    d, sens, _, qa, force, offset, c = _prepare(draws, robot, sensors, q, loads, cov)
-    ctx = _context(kind, d, c, task_h, target_sd, load_sd)
+def _linear(kind, draws, robot, sensors, q, loads, cov, batch_size, task_h=None, target_sd=None, load_sd: float = 0.0, hd=None):
+    d, sens, _, qa, force, offset, c, h = _prepare(draws, robot, sensors, q, loads, cov, hd)
+    if h is not None and kind == "task":
+        raise ConfigurationError("argument 'hd': criterion 'task' predicts the task deflection with the vjm model; use A, D, worst or worst_rel")
+    ctx = _context(kind, d, c, task_h, target_sd, load_sd, h)
     return np.asarray(_linear_scores(kind, robot, sens, force, offset, _padded(qa), ctx, int(batch_size)))[: qa.shape[0]]
 
 
-def criterion_a(draws, robot, sensors, q, loads, *, cov=None, batch_size: int = 128, load_sd: float = 0.0):
+def criterion_a(draws, robot, sensors, q, loads, *, cov=None, batch_size: int = 128, load_sd: float = 0.0, hd=None):
     r"""A-optimality: expected reduction of Σ_j Var(log k_j), shape (C, L).
 
     .. math:: \overline{\operatorname{tr}\Sigma - \operatorname{tr}\Sigma'_s}
@@ -504,10 +610,10 @@ def criterion_a(draws, robot, sensors, q, loads, *, cov=None, batch_size: int = 
     to marginalise the fixture geometry (module docstring). ``load_sd``: sd of the
     new experiment's load factor, marginalised (module docstring; 0 = nominal loads exact).
     """
-    return _linear("A", draws, robot, sensors, q, loads, cov, batch_size, load_sd=load_sd)
+    return _linear("A", draws, robot, sensors, q, loads, cov, batch_size, load_sd=load_sd, hd=hd)
 
 
-def criterion_d(draws, robot, sensors, q, loads, *, cov=None, batch_size: int = 128, load_sd: float = 0.0):
+def criterion_d(draws, robot, sensors, q, loads, *, cov=None, batch_size: int = 128, load_sd: float = 0.0, hd=None):
     r"""D-optimality / linearised EIG, shape (C, L) [nats].
 
     .. math:: \frac1S \sum_s \tfrac12 \log\det\big(I + R^{-1/2} G_s \Sigma G_s^T R^{-1/2}\big)
@@ -515,15 +621,15 @@ def criterion_d(draws, robot, sensors, q, loads, *, cov=None, batch_size: int = 
     the mutual information between θ and y of the linear-Gaussian model at draw s (with
     ``load_sd`` > 0, of the model whose load factor is integrated out: module docstring).
     """
-    return _linear("D", draws, robot, sensors, q, loads, cov, batch_size, load_sd=load_sd)
+    return _linear("D", draws, robot, sensors, q, loads, cov, batch_size, load_sd=load_sd, hd=hd)
 
 
-def criterion_worst(draws, robot, sensors, q, loads, *, cov=None, batch_size: int = 128, load_sd: float = 0.0):
+def criterion_worst(draws, robot, sensors, q, loads, *, cov=None, batch_size: int = 128, load_sd: float = 0.0, hd=None):
     r"""Worst-joint criterion: reduction of max_j Var(log k_j), shape (C, L).
 
     .. math:: \frac1S \sum_s \big(\max_j \Sigma_{jj} - \max_j \Sigma'_{s,jj}\big)
     """
-    return _linear("worst", draws, robot, sensors, q, loads, cov, batch_size, load_sd=load_sd)
+    return _linear("worst", draws, robot, sensors, q, loads, cov, batch_size, load_sd=load_sd, hd=hd)
 
 
 def target_log_sd(target: float, prob: float = 0.95) -> float:
@@ -540,7 +646,7 @@ def target_log_sd(target: float, prob: float = 0.95) -> float:
 
 
 def criterion_worst_rel(draws, robot, sensors, q, loads, *, cov=None, target: float = 0.10, prob: float = 0.95, batch_size: int = 128,
-                        load_sd: float = 0.0):
+                        load_sd: float = 0.0, hd=None):
     r"""The stopping rule's criterion: reduction of the smooth worst relative width, shape (C, L).
 
     .. math:: \varphi(\Sigma) = \frac1\beta \log\Big(1 + \sum_j \big(\Sigma_{jj} / s^2\big)^{\beta/2}\Big),
@@ -553,7 +659,8 @@ def criterion_worst_rel(draws, robot, sensors, q, loads, *, cov=None, target: fl
     from the target dominates (the rule stops on the worst joint), joints already
     inside it add almost nothing.
     """
-    return _linear("worst_rel", draws, robot, sensors, q, loads, cov, batch_size, target_sd=target_log_sd(target, prob), load_sd=load_sd)
+    return _linear("worst_rel", draws, robot, sensors, q, loads, cov, batch_size, target_sd=target_log_sd(target, prob), load_sd=load_sd,
+                   hd=hd)
 
 
 def _task_matrix(robot, task) -> np.ndarray:
@@ -568,7 +675,7 @@ def _task_matrix(robot, task) -> np.ndarray:
     return jac[:3] * (jac.T @ wt)[None, :]
 
 
-def criterion_task(draws, robot, sensors, q, loads, *, task=None, cov=None, batch_size: int = 128, load_sd: float = 0.0):
+def criterion_task(draws, robot, sensors, q, loads, *, task=None, cov=None, batch_size: int = 128, load_sd: float = 0.0, hd=None):
     r"""Task criterion (after Klimchik & Pashkevich), shape (C, L) [m²].
 
     Expected reduction of the predicted variance of the TCP deflection at the task
@@ -580,7 +687,7 @@ def criterion_task(draws, robot, sensors, q, loads, *, task=None, cov=None, batc
 
     ``task``: a :class:`stiffbayes.campaign.rig.Task` (or a (q, wrench) tuple).
     """
-    return _linear("task", draws, robot, sensors, q, loads, cov, batch_size, task_h=_task_matrix(robot, task), load_sd=load_sd)
+    return _linear("task", draws, robot, sensors, q, loads, cov, batch_size, task_h=_task_matrix(robot, task), load_sd=load_sd, hd=hd)
 
 
 def criterion_eig(draws, robot, sensors, q, loads, *, n_outer: int = EIG_OUTER, n_inner: int = EIG_INNER, seed: int = 0, return_se: bool = False, batch_size: int = 16, cov=None):
@@ -644,7 +751,7 @@ def get_criterion(name: str, *, rig=None, **context) -> Callable:
     return functools.partial(CRITERIA[name], **context) if context else CRITERIA[name]
 
 
-def variance_reduction(draws, robot, sensors, q, loads, *, cov=None, batch_size: int = 128, load_sd: float = 0.0) -> np.ndarray:
+def variance_reduction(draws, robot, sensors, q, loads, *, cov=None, batch_size: int = 128, load_sd: float = 0.0, hd=None) -> np.ndarray:
     r"""Expected reduction of each Var(log k_j), shape (C, L, n) (linearised, draw-averaged).
 
     .. math:: \frac1S \sum_s \operatorname{diag}\big(\Sigma \tilde G_s^T
@@ -652,8 +759,8 @@ def variance_reduction(draws, robot, sensors, q, loads, *, cov=None, batch_size:
 
     Summed over j it is criterion A (``load_sd``: as there).
     """
-    d, sens, _, qa, force, offset, c = _prepare(draws, robot, sensors, q, loads, cov)
-    ctx = _context("A", d, c, load_sd=load_sd)
+    d, sens, _, qa, force, offset, c, h = _prepare(draws, robot, sensors, q, loads, cov, hd)
+    ctx = _context("A", d, c, load_sd=load_sd, hd=h)
     return np.asarray(_linear_scores("reduction", robot, sens, force, offset, _padded(qa), ctx, int(batch_size)))[: qa.shape[0]]
 
 

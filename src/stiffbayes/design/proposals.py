@@ -303,6 +303,7 @@ def next_experiment(
     plan: bool = False,
     load_sd: float = 0.0,
     fixture=None,
+    hd=None,
 ) -> Proposal:
     """Propose the next (pose, load) for a rig given the current posterior.
 
@@ -333,6 +334,12 @@ def next_experiment(
         ``fixture`` term); the linearised criteria are then taken on the stiffness block
         with the geometry marginalised (:func:`stiffbayes.design.criteria.joint_covariance`).
         Not with ``plan`` nor criterion "eig"
+    hd : (S, 4, n) draws of the hd model's curve parameters (log K1/K2, log K3/K2, log T1,
+        log T2 per joint; default ``posterior_or_draws.hd_draws()`` of an hd fit): the
+        candidates are scored with the hd model's readings, the gravity preload of each
+        pose included, on its K2 block with the curve marginalised, so that the load
+        magnitudes of the rig compete on where their torques land on the curve
+        (:mod:`stiffbayes.design.criteria`); criteria A, D, worst, worst_rel
 
     Returns
     -------
@@ -344,15 +351,18 @@ def next_experiment(
         raise ConfigurationError(f"argument 'criterion': must be one of {', '.join(CRITERIA)}, got {criterion!r}")
     if fixture is None and hasattr(posterior_or_draws, "fixture_draws"):
         fixture = posterior_or_draws.fixture_draws()
+    if hd is None and hasattr(posterior_or_draws, "hd_draws"):
+        hd = posterior_or_draws.hd_draws()
     draws = _draws(posterior_or_draws, n, "posterior_or_draws")
     if draws.shape[0] < 2:
         raise ConfigurationError("argument 'posterior_or_draws': needs at least two draws (a covariance)")
-    cov = _design_covariance(draws, fixture, rig, criterion, plan)
+    cov = _design_covariance(draws, fixture, hd, rig, criterion, plan)
     rng = np.random.default_rng(seed)
-    sub = draws if draws.shape[0] <= n_draws else draws[rng.choice(draws.shape[0], int(n_draws), replace=False)]
+    pick = slice(None) if draws.shape[0] <= n_draws else rng.choice(draws.shape[0], int(n_draws), replace=False)
+    sub, sub_hd = draws[pick], None if hd is None else np.asarray(hd, dtype=np.float64)[pick]
     loading = None
     if refine and n_refine > 0 and not plan and criterion in _REFINABLE:
-        loading = _load_refinement(criterion, sub, robot, rig, cov, int(n_refine), target, prob, load_sd)
+        loading = _load_refinement(criterion, sub, robot, rig, cov, int(n_refine), target, prob, load_sd, sub_hd)
     if candidates is None:
         q = candidate_poses(robot, rig.envelope, int(n_candidates), seed=seed)
     else:
@@ -377,7 +387,7 @@ def next_experiment(
         scores = criterion_eig(draws, robot, rig.sensors, q, loads, n_outer=eig_samples[0], n_inner=eig_samples[1], seed=seed)
     else:
         scores = _linear(criterion, sub, robot, rig.sensors, q, loads, cov, batch_size, _task_matrix(robot, task) if criterion == "task" else None, tsd,
-                         load_sd)
+                         load_sd, sub_hd)
     flat = np.argsort(-scores, axis=None)
     best_c, best_l = np.unravel_index(flat[0], scores.shape)
     q_best, l_best, s_best, refined = q[best_c], int(best_l), float(scores[best_c, best_l]), False
@@ -387,7 +397,7 @@ def next_experiment(
         top = flat[: int(n_refine)]
         tc, tl = np.unravel_index(top, scores.shape)
         q_ref, ok = refine_candidates(criterion, sub, robot, rig.sensors, q[tc], loads, tl, rig.envelope, cov=cov, task=task, target_sd=tsd,
-                                      load_sd=load_sd)
+                                      load_sd=load_sd, hd=sub_hd)
         if np.any(ok):
             idx = np.flatnonzero(ok)
             for i in idx:  # a few (≤ n_refine) re-scorings with the true criterion
@@ -396,13 +406,13 @@ def next_experiment(
                     s = float(criterion_eig(draws, robot, rig.sensors, qi, li, n_outer=eig_samples[0], n_inner=eig_samples[1], seed=seed)[0, 0])
                 else:
                     s = float(_linear(criterion, sub, robot, rig.sensors, qi, li, cov, 1, _task_matrix(robot, task) if criterion == "task" else None, tsd,
-                                      load_sd)[0, 0])
+                                      load_sd, sub_hd)[0, 0])
                 if s > s_best:
                     q_best, l_best, s_best, refined = q_ref[i], int(tl[i]), s, True
     mask, codes = pose_ok(robot, rig.envelope, q_best[None])
     if not bool(np.asarray(mask)[0]):  # pragma: no cover - candidates and refined poses are checked
         raise SafetyError(f"next_experiment: the proposed pose fails the envelope ({describe_reasons(int(np.asarray(codes)[0]))})")
-    red = variance_reduction(sub, robot, rig.sensors, q_best[None], [loads[l_best]], cov=cov, load_sd=load_sd)[0, 0]
+    red = variance_reduction(sub, robot, rig.sensors, q_best[None], [loads[l_best]], cov=cov, load_sd=load_sd, hd=sub_hd)[0, 0]
     unexc = unexcitable_joints(rig)
     var_before = np.diag(cov)[:n].copy()
     name = rig.load_names[l_best]
@@ -422,18 +432,22 @@ def next_experiment(
     )
 
 
-def _design_covariance(draws, fixture, rig, criterion, plan) -> np.ndarray:
-    """Σ of θ, or the joint Σ of (θ, δg) when fixture draws are given (and not all zero)."""
-    if fixture is None or not np.any(np.asarray(fixture, dtype=np.float64)):
+def _design_covariance(draws, fixture, hd, rig, criterion, plan) -> np.ndarray:
+    """Σ of θ, or the joint Σ of (θ, hd parameters, δg) when their draws are given (a fixture not all zero)."""
+    if fixture is not None and not np.any(np.asarray(fixture, dtype=np.float64)):
+        fixture = None
+    if fixture is None and hd is None:
         return posterior_covariance(draws)
-    p = sum(geometry_size(s) for s in rig.sensors.values())
-    if np.ndim(fixture) != 2 or np.shape(fixture)[1] != p:
-        raise ConfigurationError(f"argument 'fixture': the draws have {np.shape(fixture)[-1] if np.ndim(fixture) else 0} geometry "
-                                 f"parameters but the rig's sensors have {p} (offset, anchor or axis of each, in the rig's order)")
+    if fixture is not None:
+        p = sum(geometry_size(s) for s in rig.sensors.values())
+        if np.ndim(fixture) != 2 or np.shape(fixture)[1] != p:
+            raise ConfigurationError(f"argument 'fixture': the draws have {np.shape(fixture)[-1] if np.ndim(fixture) else 0} geometry "
+                                     f"parameters but the rig's sensors have {p} (offset, anchor or axis of each, in the rig's order)")
+    what = "the fixture geometry" if hd is None else "the hd model's curve"
     if plan or criterion == "eig":
-        raise ConfigurationError("argument 'fixture': the fixture geometry is marginalised by the linearised criteria "
-                                 f"(A, D, worst, worst_rel, task), not by {'plan' if plan else 'criterion eig'}")
-    return joint_covariance(draws, fixture)
+        raise ConfigurationError(f"argument {'fixture' if hd is None else 'hd'!r}: {what} is marginalised by the linearised criteria "
+                                 f"(A, D, worst, worst_rel{', task' if hd is None else ''}), not by {'plan' if plan else 'criterion eig'}")
+    return joint_covariance(draws, fixture, hd)
 
 
 def _plan_proposal(draws, rig, q, cov, *, target, prob, n_draws, seed) -> Proposal:

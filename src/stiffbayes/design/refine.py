@@ -101,7 +101,7 @@ def _refine_program(kind: str, max_steps: int):
 
 
 def refine_candidates(kind: str, draws, robot, sensors, q0, loads, load_index, envelope, *, cov=None, task=None, radius: float = 0.3, max_steps: int = 40,
-                      target_sd=None, load_sd: float = 0.0):
+                      target_sd=None, load_sd: float = 0.0, hd=None):
     r"""Gradient refinement of candidates (C, n) each with its load (C,), through the kinematics.
 
     Maximises the linearised criterion ``kind`` (``"eig"`` is refined through its
@@ -120,8 +120,8 @@ def refine_candidates(kind: str, draws, robot, sensors, q0, loads, load_index, e
     lin_kind = "D" if kind == "eig" else kind
     if lin_kind not in _LINEAR_KINDS:
         raise ConfigurationError(f"argument 'criterion': must be one of {', '.join(CRITERIA)}, got {kind!r}")
-    d, sens, _, q0, force, offset, c = _prepare(draws, robot, sensors, q0, loads, cov)
-    ctx = _context(lin_kind, d, c, _task_matrix(robot, task) if lin_kind == "task" else None, target_sd, load_sd)
+    d, sens, _, q0, force, offset, c, h = _prepare(draws, robot, sensors, q0, loads, cov, hd)
+    ctx = _context(lin_kind, d, c, _task_matrix(robot, task) if lin_kind == "task" else None, target_sd, load_sd, h)
     lo, hi = _refine_box(robot, envelope, q0, radius)
     li = np.asarray(load_index, dtype=np.int32).reshape(-1)
     q_ref = np.asarray(_refine_program(lin_kind, int(max_steps))(robot, sens, force, offset, ctx, q0, li, lo, hi))
@@ -151,7 +151,7 @@ _REFINABLE = ("A", "D", "eig", "worst", "worst_rel", "task")
 _LOADED: set = set()
 
 
-def _load_refinement(criterion, sub, robot, rig, cov, n_refine, target, prob, load_sd):
+def _load_refinement(criterion, sub, robot, rig, cov, n_refine, target, prob, load_sd, hd=None):
     """Start loading the refinement's program in a thread, while the candidates are drawn and scored.
 
     The refinement is the largest program of a design (its executable takes ~0.2 s to
@@ -163,13 +163,13 @@ def _load_refinement(criterion, sub, robot, rig, cov, n_refine, target, prob, lo
 
     lin_kind = "D" if criterion == "eig" else criterion
     sens, _ = _sensor_tuple(rig.sensors)
-    key = (lin_kind, n_refine, sub.shape, np.shape(cov), len(sens), len(rig.loads))
+    key = (lin_kind, n_refine, sub.shape, np.shape(cov), None if hd is None else np.shape(hd), len(sens), len(rig.loads))
     if key in _LOADED or (lin_kind == "task" and rig.task is None):
         return None
     _LOADED.add(key)
     force, offset = _load_arrays(robot, list(rig.loads))
     tsd = _criteria.target_log_sd(target, prob) if lin_kind == "worst_rel" else None
-    ctx = _context(lin_kind, sub, cov, _task_matrix(robot, rig.task) if lin_kind == "task" else None, tsd, load_sd)
+    ctx = _context(lin_kind, sub, cov, _task_matrix(robot, rig.task) if lin_kind == "task" else None, tsd, load_sd, hd)
     mid = 0.5 * (np.maximum(np.asarray(robot.lower), -np.pi) + np.minimum(np.asarray(robot.upper), np.pi))
     q0 = np.tile(mid, (n_refine, 1))
     args = (robot, sens, force, offset, ctx, q0, np.zeros(n_refine, np.int32), q0 - 0.3, q0 + 0.3)

@@ -58,7 +58,7 @@ import numpy as np
 
 from stiffbayes.errors import ConfigurationError
 
-__all__ = ["MODELS", "NUISANCE", "EXTRA_SITES", "HD_PRIOR", "FIXTURE_TOLERANCE", "check_model", "fixture_sd", "fixture_info", "attach_model",
+__all__ = ["MODELS", "NUISANCE", "EXTRA_SITES", "HD_PRIOR", "FIXTURE_TOLERANCE", "check_model", "fixture_sd", "fixture_info", "hd_curve", "HD_SITES", "hd_prior_draws", "attach_model",
            "model_mean", "initial_values"]
 
 MODELS = ("vjm", "hd", "links")
@@ -182,6 +182,23 @@ def fixture_sd(sensors: dict, fixture_tolerance=None) -> np.ndarray:
     return np.concatenate(sds) if sds else np.zeros(0)
 
 
+def _hd_prior_means(robot, hd_ratios=None) -> tuple[np.ndarray, np.ndarray]:
+    """Prior medians of the hd curve: (log K1/K2, log K3/K2) (2,) and (log T1, log T2) (2, n) (module docstring)."""
+    big = np.asarray(robot.nominal_stiffness) >= HD_PRIOR["big_k"]
+    r = tuple(hd_ratios) if hd_ratios is not None else (HD_PRIOR["k1_ratio"], HD_PRIOR["k3_ratio"])
+    t = np.stack([np.where(big, HD_PRIOR["t_big"][i], HD_PRIOR["t_small"][i]) for i in range(2)])
+    return np.array([math.log(r[0]), math.log(r[1])]), np.log(t)
+
+
+def hd_prior_draws(robot, num_draws: int, rng, hd_ratios=None) -> np.ndarray:
+    """Draws (S, 4, n) of the hd curve's parameters from their priors (sites :data:`HD_SITES`)."""
+    r_mu, t_mu = _hd_prior_means(robot, hd_ratios)
+    n = robot.n_joints
+    mu = np.stack([np.full(n, r_mu[0]), np.full(n, r_mu[1]), t_mu[0], t_mu[1]])
+    sd = np.array([HD_PRIOR["ratio_sd"], HD_PRIOR["ratio_sd"], HD_PRIOR["t_sd"], HD_PRIOR["t_sd"]])[:, None]
+    return mu[None] + sd[None] * rng.standard_normal((int(num_draws), len(HD_SITES), n))
+
+
 def attach_model(design, arrays, sensors, *, model="vjm", nuisance=(), links=None, fixture_tolerance=None, hd_ratios=None):
     """The design with the per-reading arrays of ``model`` and ``nuisance`` in ``Design.extra``.
 
@@ -223,11 +240,8 @@ def attach_model(design, arrays, sensors, *, model="vjm", nuisance=(), links=Non
         extra["S"] = rows(S, (n,))
         extra["tau_g"] = rows(np.asarray(gravity_torques(robot, q))[exp], (n,))
         extra["tau_w"] = rows(np.asarray(joint_torques(robot, q, wrench))[exp], (n,))
-        big = np.asarray(robot.nominal_stiffness) >= HD_PRIOR["big_k"]
-        r = tuple(hd_ratios) if hd_ratios is not None else (HD_PRIOR["k1_ratio"], HD_PRIOR["k3_ratio"])
-        extra["hd_r_mu"] = jnp.asarray([math.log(r[0]), math.log(r[1])])
-        extra["hd_t_mu"] = jnp.asarray(np.log(np.stack([np.where(big, *[HD_PRIOR[k][0] for k in ("t_big", "t_small")]),
-                                                         np.where(big, *[HD_PRIOR[k][1] for k in ("t_big", "t_small")])])))
+        r_mu, t_mu = _hd_prior_means(robot, hd_ratios)
+        extra["hd_r_mu"], extra["hd_t_mu"] = jnp.asarray(r_mu), jnp.asarray(t_mu)
     if model == "links":
         from stiffbayes.mechanics.links import link_tcp_compliance
 
@@ -282,6 +296,20 @@ def attach_model(design, arrays, sensors, *, model="vjm", nuisance=(), links=Non
 
 
 # ------------------------------------------------------------------ the model
+def hd_curve(log_k, r1, r3, t1, t2):
+    """The hd model's three-slope curve of its parameters (module docstring), broadcast; traceable.
+
+    K2 = e^{log k}, K1 = K2 e^{r1}, K3 = K2 e^{r3}, T1 = e^{t1}, T2 = e^{t2}, width T1/10:
+    what :func:`stiffbayes.mechanics.joints.hd_deflection` takes (without its value checks).
+    """
+    k2 = jnp.exp(log_k)
+    return SimpleNamespace(k1=k2 * jnp.exp(r1), k2=k2, k3=k2 * jnp.exp(r3), t1=jnp.exp(t1), t2=jnp.exp(t2), width=0.1 * jnp.exp(t1))
+
+
+#: the hd model's sites besides log k, in the order the design stacks them (θ, then these)
+HD_SITES = ("hd_log_r1", "hd_log_r3", "hd_log_t1", "hd_log_t2")
+
+
 def model_mean(design, log_k, load_scale, *, model="vjm", nuisance=()):
     """Noise-free readings (M,) of ``model`` with its nuisance terms; samples their sites (numpyro)."""
     import numpyro  # numpyro only where a model is traced (a warm process loads programs)
@@ -303,10 +331,7 @@ def model_mean(design, log_k, load_scale, *, model="vjm", nuisance=()):
         t2 = numpyro.sample("hd_log_t2", dist.Normal(ex["hd_t_mu"][1], HD_PRIOR["t_sd"]).to_event(1))
         from stiffbayes.mechanics.joints import hd_differential
 
-        k2 = jnp.exp(log_k)
-        hd = SimpleNamespace(k1=k2 * jnp.exp(r1), k2=k2, k3=k2 * jnp.exp(r3), t1=jnp.exp(t1), t2=jnp.exp(t2),
-                             width=0.1 * jnp.exp(t1))
-        dphi = hd_differential(hd, ex["tau_g"], c[:, None] * ex["tau_w"])
+        dphi = hd_differential(hd_curve(log_k, r1, r3, t1, t2), ex["tau_g"], c[:, None] * ex["tau_w"])
         mean = jnp.sum(ex["S"] * dphi, axis=1)
     else:
         mean = c * (design.H @ x)

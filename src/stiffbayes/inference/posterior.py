@@ -188,6 +188,18 @@ class Posterior:
             return None
         return z.reshape(-1, z.shape[-1]) * np.asarray(sd, dtype=np.float64)[None, :]
 
+    def hd_draws(self) -> np.ndarray | None:
+        """Draws (S, 4, n) of the hd model's curve parameters (log K1/K2, log K3/K2, log T1, log T2), else None.
+
+        Rows aligned with :meth:`log_k_draws`; sites :data:`stiffbayes.inference.models.HD_SITES`.
+        """
+        from stiffbayes.inference.models import HD_SITES
+
+        parts = [self._post(site) for site in HD_SITES]
+        if any(p is None for p in parts):
+            return None
+        return np.stack([p.reshape(-1, p.shape[-1]) for p in parts], axis=1)
+
     def sigma_draws(self) -> dict:
         """Draws of each inferred σ: name -> (S,) [SI]."""
         a = self._post("sigma")
