@@ -18,8 +18,10 @@ records:
   model's fit (Laplace) and its coverage, and which of the two PSIS-LOO prefers, judged
   as ``fit --compare`` does (:func:`stiffbayes.inference.compare.compare_models`:
   importance-resampled Laplace fits, PSIS-LOO with their repeated draws collapsed into
-  weights, :func:`stiffbayes.inference.compare.loo`; ``--loo arviz``: az.loo on the draws
-  as they are, the rule before; the simplest model within ``TIE_SE`` dse of the best).
+  weights, :func:`stiffbayes.inference.compare.loo`, the readings where PSIS is unreliable
+  (k̂ > 0.7) refitted exactly, :func:`~stiffbayes.inference.compare.refined_loo`;
+  ``--loo collapsed``: PSIS only, the rule before; ``--loo arviz``: az.loo on the draws
+  as they are; the simplest model within ``TIE_SE`` dse of the best).
 
 ``--curve`` adds the detection power against effect size for the harmonic drive and the
 links (the effect's departure from vjm scaled by :data:`CURVE_SCALES`, 0.1 ... 2; scale s
@@ -129,7 +131,7 @@ def _summary(post, k):
 
 
 def replicate(i: int, effect: str, scale: float = 1.0, sigma_scale: float = 1.0, compare: bool = True,
-              loo_kind: str = "collapsed", compare_method: str = "laplace", chains: int = 2, draws: int = 500) -> dict:
+              loo_kind: str = "refit", compare_method: str = "laplace", chains: int = 2, draws: int = 500) -> dict:
     from stiffbayes.inference.fits import fit
 
     ds, k = simulate(i, effect, scale, sigma_scale)
@@ -149,22 +151,26 @@ def replicate(i: int, effect: str, scale: float = 1.0, sigma_scale: float = 1.0,
 
         import arviz as az
 
-        from stiffbayes.inference.compare import TIE_SE, loo
+        from stiffbayes.inference.compare import TIE_SE, loo, refined_loo
 
+        t1 = time.perf_counter()
         if compare_method == "nuts":  # as `fit --compare --method nuts --chains C --warmup D --samples D` does
-            t1 = time.perf_counter()
-            fits = {"vjm": fit(ds, method="nuts", num_chains=chains, num_samples=draws, num_warmup=draws, seed=i, progress=False),
-                    "matching": fit(ds, method="nuts", model=model, nuisance=nuisance, num_chains=chains, num_samples=draws,
-                                    num_warmup=draws, seed=i, progress=False)}
-            out["compare_wall_s"] = time.perf_counter() - t1
-            out["compare_max_rhat"] = {nm: float(np.nanmax([j.get("r_hat", np.nan) for j in p.to_dict(0.95)["joints"]])) for nm, p in fits.items()}
+            opts = {"vjm": {"method": "nuts", "num_chains": chains, "num_samples": draws, "num_warmup": draws, "seed": i}}
         else:
-            fits = {"vjm": fit(ds, method="laplace", num_chains=1, num_samples=2000, seed=i, progress=False, importance=True),
-                    "matching": fit(ds, method="laplace", model=model, nuisance=nuisance, num_chains=1, num_samples=2000, seed=i,
-                                    progress=False, importance=True)}
+            opts = {"vjm": {"method": "laplace", "num_chains": 1, "num_samples": 2000, "seed": i, "importance": True}}
+        opts["matching"] = {**opts["vjm"], "model": model, "nuisance": nuisance}
+        fits = {nm: fit(ds, progress=False, **o) for nm, o in opts.items()}
+        if compare_method == "nuts":
+            out["compare_max_rhat"] = {nm: float(np.nanmax([j.get("r_hat", np.nan) for j in p.to_dict(0.95)["joints"]])) for nm, p in fits.items()}
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            cmp = az.compare({nm: (loo(p.idata) if loo_kind == "collapsed" else p.idata) for nm, p in fits.items()}, ic="loo")
+            if loo_kind == "refit":  # fit --compare's: PSIS, unreliable readings refitted exactly (inference.compare.refined_loo)
+                loos = {nm: refined_loo(ds, p, opts[nm]) for nm, p in fits.items()}
+                out["compare_refits"] = {nm: int(v[1].size) for nm, v in loos.items()}
+                cmp = az.compare({nm: v[0] for nm, v in loos.items()}, ic="loo")
+            else:
+                cmp = az.compare({nm: (loo(p.idata) if loo_kind == "collapsed" else p.idata) for nm, p in fits.items()}, ic="loo")
+        out["compare_wall_s"] = time.perf_counter() - t1
         best = str(cmp.index[0])
         diff, dse = float(cmp.loc["vjm", "elpd_diff"]), float(cmp.loc["vjm", "dse"])
         out["prefers_matching"] = bool(best == "matching" and diff > TIE_SE * dse)
@@ -189,7 +195,7 @@ def replicate(i: int, effect: str, scale: float = 1.0, sigma_scale: float = 1.0,
 class _Task:
     """One replicate of one cell (picklable, for the Dask workers)."""
 
-    def __init__(self, cells, sigma_scale, compare, loo_kind="collapsed", compare_method="laplace", chains=2, draws=500):
+    def __init__(self, cells, sigma_scale, compare, loo_kind="refit", compare_method="laplace", chains=2, draws=500):
         self.cells, self.sigma_scale, self.compare, self.loo_kind = cells, sigma_scale, compare, loo_kind
         self.compare_method, self.chains, self.draws = compare_method, chains, draws
 
@@ -296,8 +302,9 @@ def main(argv=None) -> int:
     ap.add_argument("--effects", default=",".join(EFFECTS))
     ap.add_argument("--sigma-scale", type=float, default=1.0, help="the tracker's sigma times this (0.1: a 2 um sensor)")
     ap.add_argument("--no-compare", action="store_true")
-    ap.add_argument("--loo", default="collapsed", choices=["collapsed", "arviz"],
-                    help="LOO of the comparison: compare.loo (default, as fit --compare) or az.loo on the raw draws (before)")
+    ap.add_argument("--loo", default="refit", choices=["refit", "collapsed", "arviz"],
+                    help="LOO of the comparison: compare.refined_loo (default, as fit --compare: PSIS, readings with k > 0.7 refitted "
+                         "exactly), compare.loo (PSIS only, the rule before) or az.loo on the raw draws")
     ap.add_argument("--compare-method", default="laplace", choices=["laplace", "nuts"],
                     help="the fits of the comparison: importance-resampled Laplace (fast) or NUTS (fit --compare's default method)")
     ap.add_argument("--compare-chains", type=int, default=2, help="NUTS chains of each compared fit (--compare-method nuts)")

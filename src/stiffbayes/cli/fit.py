@@ -406,7 +406,8 @@ def _compare(dataset, models, opts, method, seed, chains, samples, warmup, likel
     for r in res["compare"]:
         typer.echo(f"{r['model']:>6} {r['rank']:>4} {_fmt(r['elpd_loo'], '.2f'):>11} {_fmt(r['p_loo'], '.1f'):>8} "
                    f"{_fmt(r['elpd_diff'], '.2f'):>10} {_fmt(r['se'], '.2f'):>8} {_fmt(r['dse'], '.2f'):>8} "
-                   f"{_fmt(r['weight'], '.2f'):>7}  {'Pareto k > 0.7' if r['warning'] else ''}")
+                   f"{_fmt(r['weight'], '.2f'):>7}  {'Pareto k > 0.7' if r['warning'] else ''}"
+                   + (f"{' ' if r['warning'] else ''}{r['refits']} reading(s) refitted exactly" if r.get("refits") else ""))
     typer.echo(f"preferred model: {res['preferred']}" + (" (others within two se of it)" if res["tie"] else ""))
 
 

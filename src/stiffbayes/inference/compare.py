@@ -21,6 +21,14 @@ with weighted draws):
           \tilde w_{iu} = \mathrm{PSIS}\big(n_u / p(y_i \mid \theta_u)\big) \text{ normalised over } u
 
 Draws without repeats (NUTS, emcee, plain Laplace) go to ``az.loo`` unchanged.
+
+Where PSIS is unreliable (a reading with Pareto k̂ above the threshold ``good_k``, 0.7 for
+large S) its elpd_i is recomputed exactly, by refitting the model without that reading
+(:func:`refined_loo`, :func:`stiffbayes.inference.fits.exact_loo_points`; Vehtari, Gelman &
+Gabry 2017 §2.1, what ``az.reloo`` does), for up to :data:`MAX_REFITS` readings a model.
+An unreliable LOO inflates that model's elpd_loo and its dse: in the misspecification
+study, 15 of the 24 comparisons that named vjm over the generating model had a vjm
+reading with k̂ > 0.7. The tie rule is unchanged.
 """
 
 from __future__ import annotations
@@ -31,7 +39,10 @@ import warnings
 from stiffbayes.errors import ConfigurationError
 from stiffbayes.inference.models import MODELS, check_model
 
-__all__ = ["TIE_SE", "compare_models", "loo", "parse_models"]
+__all__ = ["TIE_SE", "MAX_REFITS", "compare_models", "loo", "refined_loo", "parse_models"]
+
+#: at most this many exact refits per model (readings with k̂ > good_k); more keep PSIS and its warning
+MAX_REFITS = 10
 
 #: a model within this many standard errors (dse) of the best one ties with it. Two: on
 #: ideal data (experiments/model_compare.py) hd, nesting vjm, came out 4-6 elpd (1.3-1.6 dse)
@@ -91,17 +102,62 @@ def loo(idata):
                            "good_k"])
 
 
-def compare_models(dataset, models=("vjm", "hd", "links"), *, method="laplace", **fit_options) -> dict:
+def refined_loo(dataset, post, fit_options: dict, *, max_refits: int = MAX_REFITS):
+    """:func:`loo` of a fit, its unreliable readings (k̂ > good_k) replaced by exact refits.
+
+    ``fit_options`` are the fit's own arguments (method, model, nuisance, sizes, seed, ...:
+    :func:`stiffbayes.inference.fits.exact_loo_points`). Refitted readings get k̂ = 0 (as
+    ``az.reloo`` sets them); elpd_loo, its se and p_loo = lppd − elpd_loo are recomputed,
+    and the warning is cleared when no unreliable reading is left. More than
+    ``max_refits`` unreliable readings, or a table of measured loads: the PSIS result as it is.
+
+    Returns (ELPDData, the indices of the refitted readings).
+    """
+    import numpy as np
+
+    from stiffbayes.inference.fits import exact_loo_points
+
+    e = loo(post.idata)
+    k = np.asarray(e.pareto_k).reshape(-1)
+    bad = np.flatnonzero(~(k <= e.good_k))  # NaN and inf count as unreliable
+    if bad.size == 0 or bad.size > int(max_refits):
+        return e, np.zeros(0, np.int64)
+    try:
+        exact = exact_loo_points(dataset, bad, **fit_options)
+    except ConfigurationError:  # measured loads: no single-reading LOO to refit
+        return e, np.zeros(0, np.int64)
+    lppd = float(e["elpd_loo"] + e["p_loo"])
+    loo_i = e["loo_i"].copy()
+    flat = np.asarray(loo_i).reshape(-1).copy()
+    flat[bad] = exact
+    loo_i.values = flat.reshape(loo_i.shape)
+    pk = e["pareto_k"].copy()
+    kk = np.asarray(pk).reshape(-1).copy()
+    kk[bad] = 0.0
+    pk.values = kk.reshape(pk.shape)
+    out = e.copy()
+    out["loo_i"], out["pareto_k"] = loo_i, pk
+    out["elpd_loo"] = float(flat.sum())
+    out["se"] = float((flat.size * np.var(flat)) ** 0.5)
+    out["p_loo"] = lppd - float(flat.sum())
+    out["warning"] = bool(np.any(kk > e.good_k))
+    return out, bad
+
+
+def compare_models(dataset, models=("vjm", "hd", "links"), *, method="laplace", refit: bool = True, **fit_options) -> dict:
     """Fit each model and compare their LOO (module docstring).
 
     Returns
     -------
     dict with ``compare``: one row per model, best first (``model``, ``rank``,
     ``elpd_loo``, ``p_loo``, ``elpd_diff``, ``se``, ``dse``, ``weight``, ``warning``,
-    ``wall_s``), ``preferred`` (a model name), ``tie`` (the preferred one is not the
-    top-ranked one, or another is within the tie band) and ``posteriors`` (name -> Posterior).
+    ``wall_s``, ``refits``: readings whose elpd was refitted exactly), ``preferred`` (a
+    model name), ``tie`` (the preferred one is not the top-ranked one, or another is within
+    the tie band) and ``posteriors`` (name -> Posterior). ``refit``: exact refits of the
+    readings where PSIS is unreliable (:func:`refined_loo`; False: PSIS only).
     """
     import arviz as az
+    import numpy as np
 
     from stiffbayes.data.table import load_dataset
     from stiffbayes.inference.fits import fit
@@ -118,7 +174,9 @@ def compare_models(dataset, models=("vjm", "hd", "links"), *, method="laplace", 
         posts[nm] = fit(dataset, method=method, model=nm, progress=False, **fit_options)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        table = az.compare({nm: loo(p.idata) for nm, p in posts.items()}, ic="loo")
+        loos = {nm: refined_loo(dataset, p, {"method": method, "model": nm, **fit_options}) if refit else (loo(p.idata), np.zeros(0))
+                for nm, p in posts.items()}
+        table = az.compare({nm: v[0] for nm, v in loos.items()}, ic="loo")
     rows = []
     for nm, r in table.iterrows():
         def num(v):
@@ -126,7 +184,8 @@ def compare_models(dataset, models=("vjm", "hd", "links"), *, method="laplace", 
 
         rows.append({"model": str(nm), "rank": int(r["rank"]), "elpd_loo": num(r["elpd_loo"]), "p_loo": num(r["p_loo"]),
                      "elpd_diff": num(r["elpd_diff"]), "se": num(r["se"]), "dse": num(r["dse"]), "weight": num(r["weight"]),
-                     "warning": bool(r["warning"]), "wall_s": float(posts[str(nm)].info.get("wall_s", float("nan")))})
+                     "warning": bool(r["warning"]), "wall_s": float(posts[str(nm)].info.get("wall_s", float("nan"))),
+                     "refits": int(loos[str(nm)][1].size)})
     tied = [r["model"] for r in rows if r["rank"] == 0 or (r["elpd_diff"] or 0.0) <= TIE_SE * (r["dse"] or 0.0)]
     preferred = min(tied, key=MODELS.index)
     return {"compare": rows, "preferred": preferred, "tie": len(tied) > 1, "posteriors": posts}

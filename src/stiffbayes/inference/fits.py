@@ -69,6 +69,7 @@ __all__ = [
     "fit_design",
     "sample_design",
     "dataset_check_context",
+    "exact_loo_points",
     "METHODS",
 ]
 
@@ -137,18 +138,9 @@ def fit(
     """
     if method not in METHODS:
         raise ConfigurationError(f"argument 'method': must be one of {', '.join(METHODS)}, got {method!r}")
-    dataset = load_dataset(table_or_path, meta)
+    dataset, prior, design, model, nuisance = _fit_inputs(table_or_path, meta, prior, method, likelihood, forward, load_scale_sd, sigma,
+                                                          model, nuisance, links, fixture_tolerance, hd_ratios)
     robot = dataset.meta.robot
-    if prior is None:
-        prior = prior_from_meta(dataset.meta)
-    elif not isinstance(prior, Prior):
-        raise ConfigurationError(f"argument 'prior': expected a Prior, got {type(prior).__name__}")
-    prior.check_joints(robot.n_joints)
-    check_options(likelihood, forward, load_scale_sd)
-    model, nuisance = _check_model(model, nuisance, forward, method, hd_ratios, fixture_tolerance, links)
-    design = design_from_dataset(dataset, prior, sigma=sigma, forward=forward)
-    design = attach_model(design, dataset.arrays(), dict(dataset.meta.sensors), model=model, nuisance=nuisance, links=links,
-                          fixture_tolerance=fixture_tolerance, hd_ratios=hd_ratios)
     checks_context = dataset_check_context(dataset)
     return fit_design(
         design,
@@ -170,6 +162,69 @@ def fit(
         nuisance=nuisance,
         **options,
     )
+
+
+def _fit_inputs(table_or_path, meta, prior, method, likelihood, forward, load_scale_sd, sigma, model, nuisance, links, fixture_tolerance,
+                hd_ratios):
+    """(dataset, prior, design, model, nuisance) of :func:`fit`'s arguments, each checked."""
+    dataset = load_dataset(table_or_path, meta)
+    robot = dataset.meta.robot
+    if prior is None:
+        prior = prior_from_meta(dataset.meta)
+    elif not isinstance(prior, Prior):
+        raise ConfigurationError(f"argument 'prior': expected a Prior, got {type(prior).__name__}")
+    prior.check_joints(robot.n_joints)
+    check_options(likelihood, forward, load_scale_sd)
+    model, nuisance = _check_model(model, nuisance, forward, method, hd_ratios, fixture_tolerance, links)
+    design = design_from_dataset(dataset, prior, sigma=sigma, forward=forward)
+    design = attach_model(design, dataset.arrays(), dict(dataset.meta.sensors), model=model, nuisance=nuisance, links=links,
+                          fixture_tolerance=fixture_tolerance, hd_ratios=hd_ratios)
+    return dataset, prior, design, model, nuisance
+
+
+def exact_loo_points(table_or_path, rows, *, method: str = "nuts", num_chains: int = 4, num_samples: int = 1000, num_warmup: int = 1000,
+                     seed: int = 0, meta=None, prior: Prior | None = None, likelihood: str = "normal", forward: str = "linear",
+                     load_scale_sd: float | None = None, sigma: dict | None = None, model: str = "vjm", nuisance=(), links=None,
+                     fixture_tolerance: dict | None = None, hd_ratios=None, **options) -> np.ndarray:
+    r"""Exact leave-one-out predictive densities of the readings ``rows``, by one refit each.
+
+    .. math:: \mathrm{elpd}_i = \log \frac1S \sum_s p(y_i \mid \theta_s^{(-i)}),
+              \qquad \theta^{(-i)}_s \sim p(\theta \mid y_{-i})
+
+    Reading i (its index among the table's readings, the LOO's pointwise index) is left
+    out of the likelihood (its row masked, as padding is) and the model refitted with
+    :func:`fit`'s arguments (the same seed); its density is then evaluated at the refit's
+    draws. What PSIS-LOO approximates, for the points where its Pareto k̂ says the
+    approximation is unreliable (Vehtari, Gelman & Gabry 2017, §2.1: refit for k̂ > 0.7;
+    :func:`stiffbayes.inference.compare.refined_loo`). A table with measured loads
+    (correlated readings per experiment) is refused: their pointwise density is not this.
+    """
+    import dataclasses
+
+    from scipy.special import logsumexp
+
+    from stiffbayes._validate import device_array
+    from stiffbayes.inference.idata import _log_likelihood
+
+    if method not in METHODS or method == "exact-linear":
+        raise ConfigurationError(f"argument 'method': exact LOO refits need nuts, emcee or laplace, got {method!r}")
+    dataset, prior, design, model, nuisance = _fit_inputs(table_or_path, meta, prior, method, likelihood, forward, load_scale_sd, sigma,
+                                                          model, nuisance, links, fixture_tolerance, hd_ratios)
+    if design.load_noise is not None:
+        raise ConfigurationError("argument 'rows': exact LOO of single readings is not defined for measured loads (correlated readings)")
+    cfg = _Config(likelihood, forward, None if load_scale_sd is None else float(load_scale_sd), float(options.pop("nu", 4.0)), model, nuisance)
+    real = design.rows()
+    out = []
+    for i in np.asarray(rows, dtype=np.int64).reshape(-1):
+        if not 0 <= i < real.size:
+            raise ConfigurationError(f"argument 'rows': reading {int(i)} is not in the table (0..{real.size - 1})")
+        mask = np.asarray(design.mask).copy()
+        mask[real[i]] = False
+        samples, _, _ = _sample(dataclasses.replace(design, mask=device_array(mask)), prior, cfg, method, num_chains, num_samples, num_warmup,
+                                seed, False, **dict(options))
+        ll = np.asarray(_log_likelihood(design, prior, cfg, samples))[..., i].reshape(-1)
+        out.append(float(logsumexp(ll) - np.log(ll.size)))
+    return np.asarray(out)
 
 
 def _check_model(model, nuisance, forward, method, hd_ratios=None, fixture_tolerance=None, links=None):
