@@ -83,12 +83,25 @@ def test_load_sd_must_be_a_non_negative_number(setup):
         C.criterion_a(draws, robot, sensors, q, loads, load_sd=-0.1)
 
 
+def _campaign(tmp_path, rig, seed, n_exp, **settings):
+    """A simulated adaptive campaign (Laplace updates, no refinement): its (store path, experiments)."""
+    from stiffbayes.campaign import loop as L
+    from stiffbayes.campaign.store import CampaignStore
+
+    effects = settings.pop("simulation", {})
+    sim = L.simulation_from_dict({"truth_seed": seed, "seed": seed, **effects}, rig.robot, "test")
+    s = L.CampaignSettings(strategy="adaptive", target=1e-4, max_experiments=n_exp, seed=seed, n_candidates=128, laplace_draws=200,
+                           final_method="laplace", refine=False, **settings)
+    path = tmp_path / f"c{len(list(tmp_path.iterdir()))}.db"
+    L.run_campaign(L.CampaignConfig(rig=rig, settings=s, simulation=sim, source="test"), path, progress=False)
+    with CampaignStore(path, create=False) as st:
+        return path, st.experiments()
+
+
 def test_a_campaign_with_the_loads_nuisance_designs_with_it(tmp_path):
     """The campaign passes its model's load-factor sd to the design: same seed, same
     posterior at the first adaptive step, a lower (marginalised) score."""
-    from stiffbayes.campaign import loop as L
     from stiffbayes.campaign.rig import rig_from_dict
-    from stiffbayes.campaign.store import CampaignStore
 
     rig = rig_from_dict({
         "robot": "ur5",
@@ -96,16 +109,8 @@ def test_a_campaign_with_the_loads_nuisance_designs_with_it(tmp_path):
         "loads": {"mass": {"type": "hanging_mass", "mass": 2.5, "offset": [0.45, 0.0, 0.0]}},
         "safety": {"table_z": 0.0, "box_lo": [-1.0, -1.0, 0.0], "box_hi": [1.0, 1.0, 1.1], "sigma_min": 0.05},
     }, where="test rig")
-    sim = L.simulation_from_dict({"truth_seed": 5, "seed": 5}, rig.robot, "test")
-    scores = {}
-    for nuisance in ((), ("loads",)):
-        s = L.CampaignSettings(strategy="adaptive", criterion="A", target=1e-4, max_experiments=1, seed=5, n_candidates=128,
-                               laplace_draws=200, final_method="laplace", refine=False, nuisance=nuisance)
-        path = tmp_path / f"c{len(nuisance)}.db"
-        L.run_campaign(L.CampaignConfig(rig=rig, settings=s, simulation=sim, source="test"), path, progress=False)
-        with CampaignStore(path, create=False) as st:
-            exps = st.experiments()
-        scores[nuisance] = float(exps.score.iloc[0])
+    scores = {nuisance: float(_campaign(tmp_path, rig, 5, 1, criterion="A", nuisance=nuisance)[1].score.iloc[0])
+              for nuisance in ((), ("loads",))}
     assert 0.0 < scores[("loads",)] < scores[()]
 
 
@@ -233,15 +238,9 @@ def test_a_campaign_with_the_fixture_nuisance_designs_with_it(tmp_path):
                   "pull": {"type": "force_pull", "force": 60.0, "direction": [0.0, 1.0, 0.0], "offset": [0.0, 0.0, 0.05]}},
         "safety": {"table_z": 0.0, "box_lo": [-1.0, -1.0, 0.0], "box_hi": [1.0, 1.0, 1.1], "sigma_min": 0.05},
     }, where="test rig")
-    sim = L.simulation_from_dict({"truth_seed": 5, "seed": 5}, rig.robot, "test")
-    scores = {}
+    scores, paths = {}, {}
     for nuisance in ((), ("fixture",)):
-        s = L.CampaignSettings(strategy="adaptive", criterion="A", target=1e-4, max_experiments=3, seed=5, n_candidates=128,
-                               laplace_draws=200, final_method="laplace", refine=False, nuisance=nuisance)
-        path = tmp_path / f"c{len(nuisance)}.db"
-        L.run_campaign(L.CampaignConfig(rig=rig, settings=s, simulation=sim, source="test"), path, progress=False)
-        with CampaignStore(path, create=False) as st:
-            exps = st.experiments()
+        paths[nuisance], exps = _campaign(tmp_path, rig, 5, 3, criterion="A", nuisance=nuisance)
         assert (exps.status == "measured").sum() == 3
         scores[nuisance] = exps.score.to_numpy(dtype=float)
     assert 0.0 < scores[("fixture",)][0] < scores[()][0]
@@ -251,7 +250,7 @@ def test_a_campaign_with_the_fixture_nuisance_designs_with_it(tmp_path):
     fitter = L._Fitter(rig, default_prior(rig.robot), s)
     prior_fix = fitter.fixture(0)
     assert prior_fix.shape == (200, 9) and 0.0015 < np.std(prior_fix[:, 0]) < 0.0025  # 2 mm offset tolerance
-    with CampaignStore(tmp_path / "c1.db", create=False) as st:
+    with CampaignStore(paths[("fixture",)], create=False) as st:
         frame, _ = st.readings_table()
     draws, _ = fitter.update(frame, 3)
     post = fitter.fixture(3)
@@ -370,16 +369,11 @@ def test_a_campaign_of_the_hd_model_designs_with_its_curve(tmp_path):
                   "heavy": {"type": "hanging_mass", "mass": 5.0, "offset": [0.45, 0.0, 0.0]}},
         "safety": {"table_z": 0.0, "box_lo": [-1.0, -1.0, 0.0], "box_hi": [1.0, 1.0, 1.1], "sigma_min": 0.05},
     }, where="test rig")
-    sim = L.simulation_from_dict({"truth_seed": 2, "seed": 2, "harmonic_drive": True}, rig.robot, "test")
-    s = L.CampaignSettings(strategy="adaptive", criterion="D", target=1e-4, max_experiments=3, seed=2, n_candidates=128,
-                           laplace_draws=200, final_method="laplace", refine=False, model="hd")
-    path = tmp_path / "hd.db"
-    L.run_campaign(L.CampaignConfig(rig=rig, settings=s, simulation=sim, source="test"), path, progress=False)
+    path, exps = _campaign(tmp_path, rig, 2, 3, criterion="D", model="hd", simulation={"harmonic_drive": True})
     with CampaignStore(path, create=False) as st:
-        exps = st.experiments()
         frame, _ = st.readings_table()
     assert (exps.status == "measured").sum() == 3 and np.all(np.isfinite(exps.score.to_numpy(dtype=float)))
-    fitter = L._Fitter(rig, default_prior(rig.robot), s)
+    fitter = L._Fitter(rig, default_prior(rig.robot), L.CampaignSettings(strategy="adaptive", laplace_draws=200, model="hd", seed=2))
     prior_hd = fitter.hd(0)
     assert prior_hd.shape == (200, 4, 6) and 0.25 < np.std(prior_hd[:, 0]) < 0.35  # the catalogue prior's 0.3 on log K1/K2
     fitter.update(frame, 3)
