@@ -162,6 +162,7 @@ def replicate(i: int, effect: str, scale: float = 1.0, sigma_scale: float = 1.0,
         fits = {nm: fit(ds, progress=False, **o) for nm, o in opts.items()}
         if compare_method == "nuts":
             out["compare_max_rhat"] = {nm: float(np.nanmax([j.get("r_hat", np.nan) for j in p.to_dict(0.95)["joints"]])) for nm, p in fits.items()}
+            out["matching_nuts"] = _summary(fits["matching"], k)  # the matching model by NUTS (fit's default): its coverage too
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             if loo_kind == "refit":  # fit --compare's: PSIS, unreliable readings refitted exactly (inference.compare.refined_loo)
@@ -234,6 +235,10 @@ def aggregate(rows: list) -> dict:
                        matching_wall_s=float(np.median([x["matching"]["wall_s"] for x in m])))
             n_int = len(m) * len(m[0]["matching"]["covered"])
             row["coverage_band_99"] = binomial_band(n_int)
+            mn = [x["matching_nuts"]["covered"] for x in m if "matching_nuts" in x]
+            if mn:
+                mn = np.array(mn, bool)
+                row.update(matching_nuts_coverage=float(mn.mean()), matching_nuts_coverage_per_joint=list(mn.mean(0)))
         out.append(row)
     return {"cells": out}
 
@@ -339,7 +344,8 @@ def main(argv=None) -> int:
         if "matching_coverage" in c:
             line += (f"  | {c['matching_model']}{'+' + ','.join(c['matching_nuisance']) if c['matching_nuisance'] else ''}: "
                      f"coverage {c['matching_coverage']:.2f} (99% band {c['coverage_band_99'][0]:.2f}-{c['coverage_band_99'][1]:.2f}), "
-                     f"LOO prefers it {c['prefers_matching_rate']:.2f}")
+                     f"LOO prefers it {c['prefers_matching_rate']:.2f}"
+                     + (f", NUTS coverage {c['matching_nuts_coverage']:.2f}" if "matching_nuts_coverage" in c else ""))
         print(line)
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(json.dumps(res, indent=1))

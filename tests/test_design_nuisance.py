@@ -117,7 +117,7 @@ def test_a_campaign_with_the_loads_nuisance_designs_with_it(tmp_path):
 # ------------------------------------------------- fixture geometry marginalised
 def _moved(sensors, g):
     """The sensors with their geometry moved by g, by the public constructors (not with_geometry)."""
-    from stiffbayes.mechanics.sensors import PointTracker, WirePotentiometer
+    from stiffbayes.mechanics.sensors import WirePotentiometer
 
     out, i = {}, 0
     for name, s in sensors.items():
