@@ -124,11 +124,11 @@ def test_a_full_disk_is_one_warning_line_and_the_run_goes_on(tmp_path):
     code = (
         "import errno\n"
         "from jax._src import lru_cache\n"
+        "import stiffbayes as sb, numpy as np\n"
+        "r = sb.load_robot('ur5')\n"  # the cache configured (its atomic put installed): then every write fails
         "def put(self, key, value):\n"
         "    raise OSError(errno.ENOSPC, 'No space left on device')\n"
         "lru_cache.LRUCache.put = put\n"
-        "import stiffbayes as sb, numpy as np\n"
-        "r = sb.load_robot('ur5')\n"
         "a = sb.fk(r, np.zeros(6)); b = sb.jacobian_base(r, np.zeros((3, 6))); c = sb.joint_frames(r, np.zeros(6))\n"
         "print(float(a[0, 3]), b.shape)\n"
     )
@@ -139,6 +139,34 @@ def test_a_full_disk_is_one_warning_line_and_the_run_goes_on(tmp_path):
     assert len(lines) == 1, p.stderr
     assert lines[0].startswith("stiffbayes: warning: the compilation cache could not be written")
     assert "No space left" in lines[0]
+
+
+def test_cache_entries_are_written_atomically(tmp_path):
+    """An entry appears whole or not at all: a write that fails before its rename leaves
+    neither the entry nor its temporary file (a reader never sees a half-written executable)."""
+    code = (
+        "import os, pathlib\n"
+        "import stiffbayes as sb\n"
+        "sb.load_robot('ur5')\n"
+        "import jax\n"
+        "from jax._src import lru_cache\n"
+        "assert getattr(lru_cache.LRUCache.put, '_stiffbayes', False)\n"
+        "c = lru_cache.LRUCache(jax.config.jax_compilation_cache_dir, max_size=-1)\n"
+        "c.put('k1', b'x' * 1000)\n"
+        "real = os.replace\n"
+        "def broken(a, b): raise OSError('killed before the rename')\n"
+        "os.replace = broken\n"
+        "try:\n"
+        "    c.put('k2', b'y' * 1000)\n"
+        "except OSError:\n"
+        "    pass\n"
+        "os.replace = real\n"
+        "d = pathlib.Path(jax.config.jax_compilation_cache_dir)\n"
+        "print(sorted(p.name for p in d.iterdir() if p.name.startswith(('k1', 'k2', '.k'))), c.get('k1') == b'x' * 1000)\n"
+    )
+    p = _py(code, _env(STIFFBAYES_CACHE_DIR=tmp_path / "c"))
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.split("]")[0] + "]" == "['k1-cache']" and p.stdout.strip().endswith("True"), p.stdout
 
 
 def test_cache_info_and_clear(tmp_path):

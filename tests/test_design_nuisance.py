@@ -297,8 +297,9 @@ def _hd_readings(robot, sensors, q, load, phi):
 
 
 def test_hd_design_equals_the_exact_augmented_update_of_the_hd_readings(hd_setup):
-    """The hd model's criteria (K2 block, curve marginalised) against the exact update with
-    G by central differences of the hd readings themselves (rtol 1e-5)."""
+    """The hd model's criteria against the exact update with G by central differences of
+    the hd readings themselves (rtol 1e-5): A and D on the slopes block (T1, T2
+    marginalised), worst and the per-joint reductions on K2 (the whole curve marginalised)."""
     robot, sensors, loads, q, draws, hd, cov = hd_setup
     n = 6
     got = {k: C.CRITERIA[k](draws, robot, sensors, q, loads, cov=cov, hd=hd) for k in ("A", "D", "worst")}
@@ -306,7 +307,7 @@ def test_hd_design_equals_the_exact_augmented_update_of_the_hd_readings(hd_setup
     want = {k: np.zeros((3, 2)) for k in got}
     red = np.zeros((3, 2, n))
     c_t = cov[:n, :n]
-    cond = cov[n:, n:] - cov[n:, :n] @ np.linalg.solve(c_t, cov[:n, n:])
+    cond = cov[3 * n:, 3 * n:] - cov[3 * n:, :3 * n] @ np.linalg.solve(cov[:3 * n, :3 * n], cov[:3 * n, 3 * n:])
     for i, j in np.ndindex(3, 2):
         vals = {k: [] for k in got}
         for s in range(draws.shape[0]):
@@ -315,12 +316,13 @@ def test_hd_design_equals_the_exact_augmented_update_of_the_hd_readings(hd_setup
             g = np.stack([(_hd_readings(robot, sensors, q[i], loads[j], phi + step * e) - _hd_readings(robot, sensors, q[i], loads[j], phi - step * e))
                           / (2 * step) for e in np.eye(5 * n)], -1)
             m = g.shape[0]
-            post = (cov - cov @ g.T @ np.linalg.solve(np.eye(m) + g @ cov @ g.T, g @ cov))[:n, :n]
-            vals["A"].append(np.trace(c_t) - np.trace(post))
-            vals["D"].append(0.5 * (np.linalg.slogdet(c_t)[1] - np.linalg.slogdet(post)[1]))
+            full = cov - cov @ g.T @ np.linalg.solve(np.eye(m) + g @ cov @ g.T, g @ cov)
+            post, b = full[:n, :n], 3 * n  # K2 block; the slopes block (log K2, log K1/K2, log K3/K2) of A and D
+            vals["A"].append(np.trace(cov[:b, :b]) - np.trace(full[:b, :b]))
+            vals["D"].append(0.5 * (np.linalg.slogdet(cov[:b, :b])[1] - np.linalg.slogdet(full[:b, :b])[1]))
             vals["worst"].append(np.max(np.diag(c_t)) - np.max(np.diag(post)))
             red[i, j] += (np.diag(c_t) - np.diag(post)) / draws.shape[0]
-            f = g[:, n:]
+            f = g[:, 3 * n:]
             assert np.isfinite(np.linalg.slogdet(np.eye(m) + f @ cond @ f.T)[1])
         for k in got:
             want[k][i, j] = np.mean(vals[k])

@@ -169,6 +169,46 @@ def _disable() -> None:
         pass
 
 
+def _atomic_entries() -> None:
+    """Make JAX's cache write each entry atomically (a temporary file, then ``os.replace``).
+
+    ``jax._src.lru_cache.LRUCache.put`` writes an entry with a plain ``write_bytes``:
+    another process (the suite's subprocesses, a campaign's fake controller, Dask
+    workers, a second terminal) can read it half-written, and a process killed while
+    writing leaves it truncated for good; either way the next read deserialises a
+    truncated executable, which crashed the interpreter (a segmentation fault in
+    ``compilation_cache.get_executable_and_time`` in a full-suite run). JAX has no option
+    for atomic writes, hence this wrapper of its private class (only where its own
+    eviction lock is off, which is how this module configures it).
+    """
+    try:
+        from jax._src import lru_cache
+    except ImportError:  # pragma: no cover - a jax without the module: its own writes then
+        return
+    cls = lru_cache.LRUCache
+    if getattr(cls.put, "_stiffbayes", False):
+        return
+    original = cls.put
+
+    def put(self, key: str, value: bytes) -> None:
+        if not key or self.eviction_enabled:
+            return original(self, key, value)
+        folder = Path(str(self.path))
+        path = folder / f"{key}{lru_cache._CACHE_SUFFIX}"
+        if path.exists():
+            return None
+        tmp = folder / f".{key}.{os.getpid()}.{threading.get_ident()}.tmp"
+        try:
+            tmp.write_bytes(value)
+            os.replace(tmp, path)
+        finally:
+            tmp.unlink(missing_ok=True)
+        return None
+
+    put._stiffbayes = True
+    cls.put = put
+
+
 def configure() -> None:
     """Enable float64 and (unless ``STIFFBAYES_CACHE=0``) the persistent cache; idempotent."""
     global _configured
@@ -189,6 +229,7 @@ def configure() -> None:
                 jax.config.update("jax_compilation_cache_dir", str(path))
                 jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_COMPILE_TIME_S)
                 jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
+                _atomic_entries()
                 if not getattr(warnings.showwarning, "_stiffbayes", False):
                     warnings.showwarning = _showwarning_wrapper(warnings.showwarning)
         _configured = True

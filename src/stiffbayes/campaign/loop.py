@@ -68,6 +68,7 @@ from typing import Callable
 
 import numpy as np
 
+from stiffbayes.campaign import nuisance_draws
 from stiffbayes.campaign.backends import make_backends
 from stiffbayes.campaign.measure import read_all, record_differential, settle
 from stiffbayes.campaign.batch_plan import BatchProposer, BatchRunner, store_keys
@@ -264,33 +265,12 @@ class _Fitter:
         return self.state.log_k_draws(), np.asarray(self.state.design.identified)
 
     def fixture(self, step: int) -> np.ndarray | None:
-        """Draws (S, p) of the fixture geometry δg (a model with the ``fixture`` term), else None.
-
-        Of the current Laplace state; before the first experiment, of the prior
-        N(0, tolerance²) (:func:`stiffbayes.inference.models.fixture_sd`), aligned with :meth:`prior_draws`.
-        """
-        if "fixture" not in self.s.nuisance:
-            return None
-        if self.state is None:
-            from stiffbayes.inference.models import fixture_sd
-
-            sd = fixture_sd(dict(self.rig.sensors))
-            rng = np.random.default_rng(np.random.SeedSequence([self.s.seed, step, 0xF1C]))
-            return rng.standard_normal((self.s.laplace_draws, sd.size)) * sd[None, :]
-        z, extra = self.state.draws.get("fixture"), self.state.design.extra or {}
-        return None if z is None or "fixture_sd" not in extra else np.asarray(z) * np.asarray(extra["fixture_sd"])[None, :]
+        """The fixture-geometry draws (S, p) the design marginalises (:func:`~stiffbayes.campaign.nuisance_draws.fixture_draws`)."""
+        return nuisance_draws.fixture_draws(self.state, self.rig, self.s, step)
 
     def hd(self, step: int) -> np.ndarray | None:
-        """Draws (S, 4, n) of the hd curve's parameters (model ``hd``), else None: of the current
-        Laplace state, before the first experiment of their priors (aligned with :meth:`prior_draws`)."""
-        from stiffbayes.inference.models import HD_SITES, hd_prior_draws
-
-        if self.s.model != "hd":
-            return None
-        if self.state is None:
-            rng = np.random.default_rng(np.random.SeedSequence([self.s.seed, step, 0x4D]))
-            return hd_prior_draws(self.rig.robot, self.s.laplace_draws, rng)
-        return np.stack([np.asarray(self.state.draws[k]) for k in HD_SITES], axis=1)
+        """The hd curve's draws (S, 4, n) the design marginalises (:func:`~stiffbayes.campaign.nuisance_draws.hd_draws`)."""
+        return nuisance_draws.hd_draws(self.state, self.rig, self.s, step)
 
     def checks(self) -> dict | None:
         """The model checks (:mod:`stiffbayes.inference.checks`) of the current Laplace state."""

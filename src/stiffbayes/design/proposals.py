@@ -60,7 +60,7 @@ from stiffbayes.design.criteria import (  # noqa: F401  (re-exported through __a
     posterior_covariance,
     variance_reduction,
 )
-from stiffbayes.mechanics.sensors import geometry_size
+from stiffbayes.mechanics.sensor_geometry import geometry_size
 from stiffbayes.errors import ConfigurationError, SafetyError
 from stiffbayes.hardware.safety import describe_reasons, pose_ok
 from stiffbayes.design.refine import _REFINABLE, _load_refinement, refine, refine_candidates

@@ -155,7 +155,8 @@ def _default_links(robot, joints=None):
 
 def _geometry_params(sensor, tol):
     """(sd,) of the fixture parameters of one sensor (offset, then anchor or axis), and a setter g -> sensor."""
-    from stiffbayes.mechanics.sensors import WirePotentiometer, geometry_size, with_geometry
+    from stiffbayes.mechanics.sensor_geometry import geometry_size, with_geometry
+    from stiffbayes.mechanics.sensors import WirePotentiometer
 
     size = geometry_size(sensor)
     sd = [tol["offset_sd"]] * min(size, 3)

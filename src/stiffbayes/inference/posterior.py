@@ -180,7 +180,7 @@ class Posterior:
 
         Only for a fit with the ``fixture`` nuisance term (else None): δg = sd · z with z
         the fit's standardised site and sd its tolerances (``info["fixture_sd"]``), in the
-        order of the sensors (offset, then anchor or axis: :func:`stiffbayes.mechanics.sensors.geometry_size`).
+        order of the sensors (offset, then anchor or axis: :func:`stiffbayes.mechanics.sensor_geometry.geometry_size`).
         The design marginalises them (:func:`stiffbayes.design.criteria.joint_covariance`).
         """
         z, sd = self._post("fixture"), self.info.get("fixture_sd")

@@ -60,8 +60,6 @@ __all__ = [
     "predict_linear",
     "design_matrix",
     "blind_joints",
-    "geometry_size",
-    "with_geometry",
     "potentiometer_volts_to_metres",
     "potentiometer_metres_to_volts",
     "sensor_from_dict",
@@ -238,32 +236,6 @@ class JointEncoders(Sensor):
 
 SENSOR_KINDS = {c.kind: c for c in (PoseTracker, PointTracker, WirePotentiometer, DialGauge, JointEncoders)}
 
-
-def geometry_size(sensor: Sensor) -> int:
-    """Number of hand-measured geometry parameters g of a sensor (issue 12's ``fixture`` term).
-
-    3 for the tool offset of a tracker, 6 for a wire potentiometer (offset, anchor) or a
-    dial gauge (offset, axis), 0 for joint encoders (no fixture).
-    """
-    if isinstance(sensor, JointEncoders):
-        return 0
-    return 6 if isinstance(sensor, (WirePotentiometer, DialGauge)) else 3
-
-
-def with_geometry(sensor: Sensor, g) -> Sensor:
-    """The sensor with its geometry moved by g (:func:`geometry_size` entries; traceable).
-
-    g[:3] is added to ``offset_tool`` [m, TCP frame], g[3:6] to ``anchor_base`` [m] of a
-    wire potentiometer or to ``axis_base`` [rad, small rotation as a vector added to the
-    unit axis] of a dial gauge.
-    """
-    if geometry_size(sensor) == 0:
-        return sensor
-    s = eqx.tree_at(lambda z: z.offset_tool, sensor, jnp.asarray(sensor.offset_tool) + g[:3])
-    extra = "anchor_base" if isinstance(sensor, WirePotentiometer) else "axis_base" if isinstance(sensor, DialGauge) else None
-    if extra is not None:
-        s = eqx.tree_at(lambda z: getattr(z, extra), s, jnp.asarray(getattr(sensor, extra)) + g[3:6])
-    return s
 
 
 def _check_sensor(robot, sensor):
