@@ -82,3 +82,32 @@ def test_the_prefetch_key_leaves_out_file_arguments(tmp_path):
     assert _prefetch_key(["fit", "data.csv", "--method", "nuts", "--out", "out/post.nc", "--no-progress"]) == \
         ("fit", "--method", "nuts", "--out", "--no-progress")
     assert _prefetch_key(["design", str(table), "--n-candidates", "1024"]) == ("design", "--n-candidates", "1024")
+
+
+def test_released_programs_load_again_and_free_their_mappings():
+    """release_compiled drops the process's executables (their memory mappings go with
+    them) and the next call compiles or loads the program again, with the same result."""
+    import gc
+
+    import jax
+    import numpy as np
+
+    from stiffbayes import _traces
+    from stiffbayes.kinematics.robots import load_robot
+    from stiffbayes.design.criteria import design_matrices
+    from stiffbayes.mechanics.loads import HangingMass
+    from stiffbayes.mechanics.sensors import PointTracker
+
+    def maps():
+        with open("/proc/self/maps") as f:
+            return sum(1 for _ in f)
+
+    robot = load_robot("ur5")
+    args = (robot, {"t": PointTracker((0.1, 0.0, 0.0), 1e-5)}, np.zeros((3, 6)) + 0.3, [HangingMass(2.0, (0.2, 0.0, 0.0))])
+    first = design_matrices(*args)
+    before = maps()
+    assert _traces.release_compiled() >= 1 and not _traces._compiled
+    jax.clear_caches()
+    gc.collect()
+    assert maps() < before
+    np.testing.assert_array_equal(design_matrices(*args), first)

@@ -190,6 +190,22 @@ def _executable(key: str, exp):
     return _compiled[key]
 
 
+def release_compiled() -> int:
+    """Drop this process's compiled programs (they load again from the cache when next called).
+
+    Each XLA:CPU executable keeps its machine code in its own memory mappings; a process
+    that compiles hundreds of programs (the test suite, a long notebook session) can reach
+    the kernel's limit on mappings (``vm.max_map_count``, 65 530 by default), after which
+    XLA aborts or crashes mid-compile. Returns how many were dropped; programs being
+    loaded by a prefetch are kept.
+    """
+    with _lock:
+        keys = [k for k in _compiled if k not in _pending]
+        for k in keys:
+            del _compiled[k]
+    return len(keys)
+
+
 def _claim(key: str) -> threading.Event | None:
     """The key's event if this thread is now to compile it; None if it is compiled or being compiled."""
     with _lock:
