@@ -32,8 +32,8 @@ def posterior_covariance(draws, cov=None, n_extra: int = 0, required: int = 0) -
 
     ``cov`` may be (n, n), or (n + e, n + e) with e = ``n_extra`` > 0 nuisance
     parameters ν: the joint Σ of (θ, ν) (:func:`joint_covariance`: the hd curve's
-    parameters, then the fixture geometry δg), which the criteria then marginalise. The
-    first ``optional`` of them (the fixture) may be left out: (n + optional, …) is also taken.
+    parameters, then the fixture geometry δg), which the criteria then marginalise. Only
+    the first ``required`` of them are needed: (n + required, …) is also taken (no fixture).
     """
     d = np.asarray(draws, dtype=np.float64)
     n = d.shape[1]
@@ -159,12 +159,9 @@ def _joint_columns(s, ds, tau_w, tau_g, ctx):
             curve = hd_curve(*p)
             return hd_deflection(curve, tg + tw) - hd_deflection(curve, tg)
 
-        ones = jnp.ones_like(th)
-        cols = []
-        for i in range(len(pars)):
-            tangents = tuple(ones if j == i else jnp.zeros_like(th) for j in range(len(pars)))
-            delta, d_i = jax.jvp(dphi, pars, tangents)
-            cols.append(d_i)  # (X, S, n)
+        delta, lin = jax.linearize(dphi, *pars)  # the curve evaluated once, then one tangent per kind
+        ones, zero = jnp.ones_like(th), jnp.zeros_like(th)
+        cols = [lin(*(ones if j == i else zero for j in range(len(pars)))) for i in range(len(pars))]  # each (X, S, n)
         dl = hd_compliance(hd_curve(*pars), tg + tw) * tw  # ∂Δφ/∂ε
     else:
         delta = tau_w[:, None, :] * ctx.x[None]  # (X, S, n)
