@@ -102,10 +102,13 @@ def test_released_programs_load_again_and_free_their_mappings():
         with open("/proc/self/maps") as f:
             return sum(1 for _ in f)
 
+    with open("/proc/sys/vm/max_map_count") as f:
+        limit = int(f.read())
     robot = load_robot("ur5")
     args = (robot, {"t": PointTracker((0.1, 0.0, 0.0), 1e-5)}, np.zeros((3, 6)) + 0.3, [HangingMass(2.0, (0.2, 0.0, 0.0))])
     first = design_matrices(*args)
     before = maps()
+    assert abs(_traces.mappings_used() - before / limit) < 200 / limit  # the conftest's trigger
     assert _traces.release_compiled() >= 1 and not _traces._compiled
     jax.clear_caches()
     gc.collect()

@@ -27,7 +27,7 @@ import threading
 from pathlib import Path
 from typing import Callable
 
-__all__ = ["memo", "prefetch", "source_fingerprint", "traced", "write_prefetch"]
+__all__ = ["mappings_used", "memo", "prefetch", "source_fingerprint", "traced", "write_prefetch"]
 
 _lock = threading.Lock()
 _memory: dict[str, object] = {}
@@ -188,6 +188,21 @@ def _executable(key: str, exp):
         finally:
             _release(key, mine)
     return _compiled[key]
+
+
+def mappings_used() -> float | None:
+    """Fraction of the kernel's limit on memory mappings this process holds (None off Linux).
+
+    ``len(/proc/self/maps) / vm.max_map_count``: the quantity whose approach to 1 makes XLA
+    fail mid-compile (see :func:`release_compiled`); reading it costs a few milliseconds.
+    """
+    try:
+        with open("/proc/self/maps", "rb") as maps:
+            held = sum(1 for _ in maps)
+        with open("/proc/sys/vm/max_map_count") as limit:
+            return held / int(limit.read())
+    except (OSError, ValueError, ZeroDivisionError):
+        return None
 
 
 def release_compiled() -> int:
