@@ -11,7 +11,7 @@ import pytest
 
 from stiffbayes.campaign.config import DEMO_RIG
 from stiffbayes.campaign.rig import load_rig, rig_from_dict
-from stiffbayes.design.cost import batch_time, cost_from_dict, experiment_time, marginal_time, move_time
+from stiffbayes.design.cost import batch_time, experiment_time, marginal_time, move_time
 from stiffbayes.errors import ConfigurationError
 from stiffbayes.hardware.ur_pose import movej_duration, movej_time
 from stiffbayes.testing.fake_ur.plants import MoveJ
@@ -89,7 +89,6 @@ def test_experiment_and_batch_times():
     c = rig.cost
     rng = np.random.default_rng(0)
     q0, route = rng.uniform(-1, 1, 6), rng.uniform(-1, 1, (4, 6))
-    u = c.unloaded_index
     t = lambda a, b: float(movej_time(a, b, c.speed, c.acc))  # noqa: E731
     # explicit sum of the steps (module docstring)
     out = t(q0, route[0]) + 1.0 + 2.5

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import getpass
 import importlib.util
-import os
 import signal
 import socket
 import subprocess

@@ -224,7 +224,7 @@ def _brute_force_exact(f, p, s, n_max=10):
     """The fewest integer experiments meeting every target, by enumerating all multisets."""
     import itertools
 
-    k, n = f.shape[0], f.shape[1]
+    k = f.shape[0]
     for total in range(n_max + 1):
         for combo in itertools.combinations_with_replacement(range(k), total):
             c = np.bincount(np.array(combo, dtype=int), minlength=k).astype(float)

@@ -430,7 +430,7 @@ class PopulationPosterior:
 
         from stiffbayes._io import atomic_write
 
-        n, R = self.n_joints, len(self.robot_ids)
+        n = self.n_joints
         joints = [f"joint{j + 1}" for j in range(n)]
         idata = az.from_dict(
             posterior={"mu": self.mu, "tau": self.tau, "theta": self.theta},

@@ -113,7 +113,6 @@ def simulate_fleet(out_dir, *, n_robots: int = 12, seed: int = 0, spread: float 
     ``robots`` (id, log k at t = 0, aged joint), ``campaigns`` (robot_id, model, time,
     store, visit, experiments, truth).
     """
-    from stiffbayes.campaign.loop import run_campaign
     from stiffbayes.campaign.config import DEMO_RIG
     from stiffbayes.campaign.rig import rig_from_dict
 

@@ -18,7 +18,6 @@ All maths is batched over leading dimensions; the map is one vmapped Jacobian ca
 from __future__ import annotations
 
 import io
-from pathlib import Path
 from typing import NamedTuple
 
 import jax

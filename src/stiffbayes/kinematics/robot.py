@@ -28,7 +28,7 @@ import numpy as np
 
 from stiffbayes._validate import device_array
 from stiffbayes.errors import RobotDefinitionError
-from stiffbayes.kinematics.transforms import rot_x, rot_z, translation
+from stiffbayes.kinematics.transforms import rot_x, translation
 
 __all__ = ["Robot", "GRAVITY"]
 
