@@ -131,7 +131,8 @@ def _summary(post, k):
 
 
 def replicate(i: int, effect: str, scale: float = 1.0, sigma_scale: float = 1.0, compare: bool = True,
-              loo_kind: str = "refit", compare_method: str = "laplace", chains: int = 2, draws: int = 500) -> dict:
+              loo_kind: str = "refit", compare_method: str = "laplace", chains: int = 2, draws: int = 500,
+              none_against: str | None = None) -> dict:
     from stiffbayes.inference.fits import fit
 
     ds, k = simulate(i, effect, scale, sigma_scale)
@@ -139,8 +140,9 @@ def replicate(i: int, effect: str, scale: float = 1.0, sigma_scale: float = 1.0,
     vjm = fit(ds, method="laplace", num_chains=1, num_samples=2000, seed=i, progress=False)
     out = {"effect": effect, "scale": scale, "index": i, "vjm": _summary(vjm, k), "vjm_wall_s": time.perf_counter() - t0,
            "misfit": bool(vjm.checks["misfit"]) if vjm.checks else None}
-    if compare and effect in MATCHING:
-        model, nuisance = MATCHING[effect]
+    matching = dict(MATCHING, none=(none_against, ())) if none_against else MATCHING
+    if compare and effect in matching:  # effect "none" with --none-against: the false preference of that model
+        model, nuisance = matching[effect]
         t0 = time.perf_counter()
         post = fit(ds, method="laplace", model=model, nuisance=nuisance, num_chains=1, num_samples=2000, seed=i, progress=False)
         out["matching"] = {"model": model, "nuisance": list(nuisance), **_summary(post, k), "wall_s": time.perf_counter() - t0,
@@ -196,13 +198,15 @@ def replicate(i: int, effect: str, scale: float = 1.0, sigma_scale: float = 1.0,
 class _Task:
     """One replicate of one cell (picklable, for the Dask workers)."""
 
-    def __init__(self, cells, sigma_scale, compare, loo_kind="refit", compare_method="laplace", chains=2, draws=500):
+    def __init__(self, cells, sigma_scale, compare, loo_kind="refit", compare_method="laplace", chains=2, draws=500,
+                 none_against=None):
         self.cells, self.sigma_scale, self.compare, self.loo_kind = cells, sigma_scale, compare, loo_kind
-        self.compare_method, self.chains, self.draws = compare_method, chains, draws
+        self.compare_method, self.chains, self.draws, self.none_against = compare_method, chains, draws, none_against
 
     def __call__(self, j: int):
         effect, scale, i = self.cells[j]
-        return replicate(i, effect, scale, self.sigma_scale, self.compare, self.loo_kind, self.compare_method, self.chains, self.draws)
+        return replicate(i, effect, scale, self.sigma_scale, self.compare, self.loo_kind, self.compare_method, self.chains, self.draws,
+                         self.none_against)
 
 
 def binomial_band(n: int, p: float = 0.95, level: float = 0.99) -> tuple[float, float]:
@@ -314,6 +318,9 @@ def main(argv=None) -> int:
                     help="the fits of the comparison: importance-resampled Laplace (fast) or NUTS (fit --compare's default method)")
     ap.add_argument("--compare-chains", type=int, default=2, help="NUTS chains of each compared fit (--compare-method nuts)")
     ap.add_argument("--compare-draws", type=int, default=500, help="NUTS warmup and draws per chain (--compare-method nuts)")
+    ap.add_argument("--none-against", choices=["hd", "links"], default=None,
+                    help="effect 'none' (vjm's own data) is compared with this model too: its prefers_matching_rate is "
+                         "how often --compare wrongly prefers it (the tie rule's false preference)")
     ap.add_argument("--rows", action="store_true", help="keep every replicate's record in the JSON (rows)")
     ap.add_argument("--out", default=str(Path(__file__).resolve().parent / "results" / "misspecification.json"))
     _replicates.add_arguments(ap)
@@ -329,11 +336,13 @@ def main(argv=None) -> int:
         cells += [(e, s, i) for e in CURVE_EFFECTS for s in CURVE_SCALES if s != 1.0 for i in range(a.replicates)]
     opts = _replicates.options(a)
     t0 = time.perf_counter()
-    rows = _replicates.map_replicates(_Task(cells, a.sigma_scale, not a.no_compare, a.loo, a.compare_method, a.compare_chains, a.compare_draws), range(len(cells)), **opts)
+    rows = _replicates.map_replicates(_Task(cells, a.sigma_scale, not a.no_compare, a.loo, a.compare_method, a.compare_chains, a.compare_draws,
+                                            a.none_against), range(len(cells)), **opts)
     res = aggregate(rows)
     res.update(replicates=a.replicates, n_experiments=N_EXP, sigma_scale=a.sigma_scale, wall_s=time.perf_counter() - t0,
                how=_replicates.describe(opts), digest=_replicates.digest(rows), compare=not a.no_compare, loo=a.loo,
-               compare_method=a.compare_method, compare_chains=a.compare_chains, compare_draws=a.compare_draws)
+               compare_method=a.compare_method, compare_chains=a.compare_chains, compare_draws=a.compare_draws,
+               none_against=a.none_against)
     if a.curve:
         res["curve"] = power_curve(res)
     if a.rows:
