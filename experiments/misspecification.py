@@ -37,6 +37,18 @@ Usage::
     python experiments/misspecification.py [--replicates N] [--curve] [--sigma-scale F]
         [--out experiments/results/misspecification.json] [--workers N | --scheduler URL | --serial]
 
+Runs of record with the comparison by NUTS (2 chains x (500 + 500), exact refits):
+
+- ``--effects links,harmonic_drive --replicates 100 --compare-method nuts --workers 2 --rows
+  --out experiments/results/misspecification_compare_refit.json`` (5 321 s on 2 cores):
+  --compare picks hd on 0.86 of the hd data sets, links on 0.90 of the links ones; the
+  generating model leads by elpd in every one of the 200, and every miss is a tie
+  (within 2 dse); hd's own coverage by NUTS 1.00 (600 intervals; the simulator's curve
+  sits at the hd prior's medians), links' 0.955.
+- ``--effects none --none-against hd --replicates 40 ...
+  --out experiments/results/misspecification_false_preference_hd.json`` (2 825 s): on
+  vjm's own data hd is preferred in 0 of 40 (ranked first in 4, by <= 1.8 elpd, <= 0.74 dse).
+
 Every replicate is seeded by its index (experiments/_replicates.py): the same results
 however many workers run it. All fits are Laplace (importance-resampled for hd), the
 fast path: NUTS on hd is ~180x slower (experiments/model_compare.py).

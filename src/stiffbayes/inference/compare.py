@@ -28,7 +28,8 @@ large S) its elpd_i is recomputed exactly, by refitting the model without that r
 Gabry 2017 §2.1, what ``az.reloo`` does), for up to :data:`MAX_REFITS` readings a model.
 An unreliable LOO inflates that model's elpd_loo and its dse: in the misspecification
 study, 15 of the 24 comparisons that named vjm over the generating model had a vjm
-reading with k̂ > 0.7. The tie rule is unchanged.
+reading with k̂ > 0.7. With the refits, NUTS fits still pick hd on 86 of 100 hd data sets:
+every miss is the tie rule's (:data:`TIE_SE`), not an unreliable LOO.
 """
 
 from __future__ import annotations
@@ -47,7 +48,11 @@ MAX_REFITS = 10
 #: a model within this many standard errors (dse) of the best one ties with it. Two: on
 #: ideal data (experiments/model_compare.py) hd, nesting vjm, came out 4-6 elpd (1.3-1.6 dse)
 #: ahead in 2 of 5 replicates (the importance-resampled Laplace draws it is judged on
-#: repeat, p_loo is optimistic); on hd or links data the generating model leads by 4-5 dse
+#: repeat, p_loo is optimistic). It is what now limits --compare with NUTS fits
+#: (experiments/results/misspecification_compare_refit.json, 100 replicates, exact refits):
+#: on hd data hd leads vjm by > 4 elpd in all 100, but by 1.3-2.0 dse in the 14 it loses
+#: (0.86 picked; 0.97 at 1.645 dse), links 0.90 (0.98); on vjm data hd is ahead in 4 of 40,
+#: by <= 1.8 elpd and <= 0.74 dse (misspecification_false_preference_hd.json)
 TIE_SE = 2.0
 
 
