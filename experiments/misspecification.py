@@ -47,7 +47,10 @@ Runs of record with the comparison by NUTS (2 chains x (500 + 500), exact refits
   sits at the hd prior's medians), links' 0.955.
 - ``--effects none --none-against hd --replicates 40 ...
   --out experiments/results/misspecification_false_preference_hd.json`` (2 825 s): on
-  vjm's own data hd is preferred in 0 of 40 (ranked first in 4, by <= 1.8 elpd, <= 0.74 dse).
+  vjm's own data hd is preferred in 0 of 40 (ranked first in 4, by <= 1.8 elpd, <= 0.74 dse);
+  ``--none-against links``: links in 0 of 40 (``..._false_preference_links.json``); without
+  ``--compare-method nuts`` (importance-resampled Laplace), hd in 1 of 40, never more than
+  3.9 elpd ahead (``..._false_preference_hd_laplace.json``).
 
 Every replicate is seeded by its index (experiments/_replicates.py): the same results
 however many workers run it. All fits are Laplace (importance-resampled for hd), the

@@ -52,7 +52,9 @@ MAX_REFITS = 10
 #: (experiments/results/misspecification_compare_refit.json, 100 replicates, exact refits):
 #: on hd data hd leads vjm by > 4 elpd in all 100, but by 1.3-2.0 dse in the 14 it loses
 #: (0.86 picked; 0.97 at 1.645 dse), links 0.90 (0.98); on vjm data hd is ahead in 4 of 40,
-#: by <= 1.8 elpd and <= 0.74 dse (misspecification_false_preference_hd.json)
+#: by <= 1.8 elpd and <= 0.74 dse (misspecification_false_preference_hd.json), links in 1 of
+#: 40 by <= 0.36 dse; with Laplace fits hd is preferred in 1 of 40, 2 of 40 beyond 1.645 dse,
+#: but never > 3.9 elpd ahead (misspecification_false_preference_hd_laplace.json)
 TIE_SE = 2.0
 
 
